@@ -62,3 +62,20 @@ def test_colmap_damaged_model_is_one_line_error(fern_model, tmp_path):
         (tmp_path / "sparse" / "0" / name).write_bytes(data[: len(data) // 2] if name == "images.bin" else data)
     with pytest.raises(DatasetError, match="cannot read COLMAP model"):
         datasets.load(tmp_path)
+
+
+@pytest.mark.parametrize("model,params", [
+    ("OPENCV", [500.0, 510.0, 320.0, 240.0, 0.05, -0.02, 0.003, -0.002]),
+    ("RADIAL", [500.0, 320.0, 240.0, -0.08, 0.01]),
+    ("PINHOLE", [500.0, 510.0, 321.0, 239.0]),
+])
+def test_camera_models_project_like_pycolmap(model, params):
+    from vitrina.cameras import CV_TO_GL, Cameras
+    from vitrina.datasets.colmap import intrinsics_from_colmap
+
+    camera = pycolmap.Camera(model=model, width=640, height=480, params=params)
+    fx, fy, cx, cy, dist = intrinsics_from_colmap(camera)
+    cams = Cameras((np.eye(4) @ CV_TO_GL)[None], fx, fy, cx, cy, 640, 480, [dist])
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-1.5, 1.5, (300, 2)), rng.uniform(2, 5, 300)]  # in front (OpenCV +z)
+    np.testing.assert_allclose(cams.project(points, 0)[0], np.array(camera.img_from_cam(points)), atol=1e-6)

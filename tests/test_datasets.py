@@ -58,6 +58,7 @@ def test_blender_depth_backprojects_onto_matching_colours(lego):
         depth_j = lego.load_depth(j)[px[:, 1], px[:, 0]]
         visible = np.abs(depth_j - z[ok]) < 0.05  # not occluded in view j
         assert visible.mean() > 0.6
+        assert np.median(np.abs(depth_j - z[ok])[visible]) < 0.02  # 8-bit depth steps are 0.031 units
         colours_i = lego.load_image(i)[fg][ok][visible]
         colours_j = lego.load_image(j)[px[visible, 1], px[visible, 0]]
         errors.append(np.median(np.abs(colours_i - colours_j)))

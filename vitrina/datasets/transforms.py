@@ -272,13 +272,11 @@ def write_scene(scene: Scene, out_dir: Path, overwrite: bool = False) -> Path:
             meta["ply_file_path"] = "sparse_pc.ply"
         meta["vitrina"] = {
             "version": 1,
-            "source_format": scene.format if scene.format != "vitrina" else scene.metadata.get(
-                "source_format", "vitrina"),
             "scene_box": scene.scene_box.tolist(),
             "depth_scale": depth_scale,
             "semantic_classes": {str(k): v for k, v in scene.mask_classes.items()},
             "background": scene.background.tolist(),
-            "metadata": _jsonable(scene.metadata),
+            "metadata": _jsonable({"source_format": scene.format} | scene.metadata),
         }
         with open(tmp / "transforms.json", "w") as f:
             json.dump(meta, f, indent=2)
