@@ -46,17 +46,19 @@ class Primitive:
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points ``(M, 3)`` -> local coordinates ``(M, 3)``."""
-        return (points - self.center) @ self.rotation
+        return mul3(points - self.center, self.rotation)
 
     def rotated_z(self, angle: float) -> "Primitive":
         """The primitive turned by ``angle`` radians about the world z axis through the origin."""
         rz = rotation_z(angle)
-        return Primitive(self.kind, self.label, self.material, rz @ self.center, rz @ self.rotation, self.size)
+        return Primitive(self.kind, self.label, self.material, rz @ self.center, rz @ self.rotation,
+                         self.size)
 
     def as_dict(self) -> dict:
         """JSON-friendly description (lists of floats), as stored in ``Scene.metadata["primitives"]``."""
         return {"kind": self.kind, "label": int(self.label), "material": self.material,
-                "center": self.center.tolist(), "rotation": self.rotation.tolist(), "size": self.size.tolist()}
+                "center": self.center.tolist(), "rotation": self.rotation.tolist(),
+                "size": self.size.tolist()}
 
 
 def rotation_z(angle: float) -> np.ndarray:
@@ -122,30 +124,54 @@ def stand_markers() -> np.ndarray:
 
 
 # ---- ray intersection --------------------------------------------------------------------------
+def mul3(x: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``x (M, 3) @ m (3, 3)`` column by column, without BLAS: its worker threads stall badly on a
+    loaded 2-core machine for these tall, thin products."""
+    out = np.empty((len(x), 3), dtype=np.result_type(x, m))
+    for k in range(3):
+        out[:, k] = x[:, 0] * m[0, k] + x[:, 1] * m[1, k] + x[:, 2] * m[2, k]
+    return out
+
+
+def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of ``(M, 3)`` arrays -> ``(M,)``."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def intersect(prim: Primitive, origins: np.ndarray, dirs: np.ndarray, t_min: float = 0.0):
     """First hit of rays ``origin + t * dir`` (``(R, 3)`` each, float64) with one primitive.
 
     Returns ``t: (R,)`` (inf on a miss; in units of ``dirs``, so z-depth for camera rays) and
     ``part: (R,)`` int64. Only hits with ``t > t_min`` count.
     """
-    o = (origins - prim.center) @ prim.rotation
-    d = dirs @ prim.rotation
+    o = mul3(origins - prim.center, prim.rotation)
+    d = mul3(dirs, prim.rotation)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if prim.kind == "cylinder":
             return _hit_cylinder(o, d, *prim.size, t_min)
-        t1 = (-prim.size - o) / d
-        t2 = (prim.size - o) / d
+        # Ray parameters where it crosses the near (lo) and far (hi) plane of each slab.
+        lo, hi = [], []
+        for k in range(3):
+            ta = (-prim.size[k] - o[:, k]) / d[:, k]
+            tb = (prim.size[k] - o[:, k]) / d[:, k]
+            lo.append(np.minimum(ta, tb))
+            hi.append(np.maximum(ta, tb))
+        axis = np.zeros(len(o), dtype=np.int64)
         if prim.kind == "room":  # leave the box: the nearest exit plane
-            t_exit = np.maximum(t1, t2)
-            axis = np.argmin(t_exit, axis=1)
-            t = np.take_along_axis(t_exit, axis[:, None], 1)[:, 0]
+            t = hi[0]
+            for k in (1, 2):
+                nearer = hi[k] < t
+                t = np.where(nearer, hi[k], t)
+                axis[nearer] = k
             negative = np.take_along_axis(d, axis[:, None], 1)[:, 0] < 0
             t = np.where(t > t_min, t, np.inf)
         else:  # slab test: enter all three slabs before leaving any
-            t_enter = np.minimum(t1, t2)
-            axis = np.argmax(t_enter, axis=1)
-            t = np.take_along_axis(t_enter, axis[:, None], 1)[:, 0]
-            t_leave = np.min(np.maximum(t1, t2), axis=1)
+            t = lo[0]
+            for k in (1, 2):
+                later = lo[k] > t
+                t = np.where(later, lo[k], t)
+                axis[later] = k
+            t_leave = np.minimum(np.minimum(hi[0], hi[1]), hi[2])
             negative = np.take_along_axis(d, axis[:, None], 1)[:, 0] > 0  # entering through the - face
             t = np.where((t <= t_leave) & (t > t_min), t, np.inf)
     return t, 2 * axis + negative
@@ -192,7 +218,8 @@ def local_normals(prim: Primitive, local: np.ndarray, part: np.ndarray) -> np.nd
     rows = np.arange(len(local))
     if prim.kind == "cylinder":
         side = part == 0
-        n[side, :2] = local[side, :2] / np.linalg.norm(local[side, :2], axis=1, keepdims=True)
+        rho = np.hypot(local[side, 0], local[side, 1])
+        n[side, 0], n[side, 1] = local[side, 0] / rho, local[side, 1] / rho
         n[part == 1, 2] = 1.0
         n[part == 2, 2] = -1.0
         return n
