@@ -1,0 +1,33 @@
+"""The grid field's fast gather against grid_sample (the slow reference): values and gradients."""
+import torch
+
+from vitrina.fields.grid import GridField, GridFieldConfig, trilinear, trilinear_reference
+
+
+def test_trilinear_matches_grid_sample_values_and_gradients():
+    r, c = 9, 4
+    g = torch.Generator().manual_seed(0)
+    grid = torch.randn(r ** 3, c, generator=g, requires_grad=True)
+    pts = torch.rand(500, 3, generator=g)
+    pts[:5] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [1, 0, 0.5], [0.999, 0.001, 1], [0.5, 0.5, 0.5]])
+    fast, slow = trilinear(grid, r, pts), trilinear_reference(grid, r, pts)
+    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+    w = torch.randn(500, c, generator=g)
+    ga = torch.autograd.grad((fast * w).sum(), grid)[0]
+    gb = torch.autograd.grad((trilinear_reference(grid, r, pts) * w).sum(), grid)[0]
+    torch.testing.assert_close(ga, gb, atol=1e-5, rtol=1e-5)
+
+
+def test_upsample_keeps_the_function():
+    field = GridField(GridFieldConfig(resolution=8, sh_degree=1), [[-1.0] * 3, [1.0] * 3])
+    with torch.no_grad():
+        field.density.copy_(torch.randn_like(field.density))
+        field.colour.copy_(torch.randn_like(field.colour))
+    pts = torch.rand(300, 3) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.randn(300, 3), dim=-1)
+    before = field.query(pts, dirs)
+    field.upsample(15)  # 8 -> 15 vertices: every old vertex survives, new ones interpolate linearly
+    after = field.query(pts, dirs)
+    assert field.colour.shape == (15 ** 3, 12) and field.density.shape == (15 ** 3, 1)
+    torch.testing.assert_close(before[0], after[0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(before[1], after[1], atol=1e-4, rtol=1e-4)

@@ -1,0 +1,60 @@
+"""Packed sampling and compositing against slow, obviously-correct references: values and gradients."""
+import torch
+
+from vitrina.render import OccupancyGrid, composite, composite_reference, ray_box, sample_rays
+
+
+def random_rays(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    origins = torch.randn(n, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 3.0])
+    target = torch.rand(n, 3, generator=g) - 0.5
+    dirs = torch.nn.functional.normalize(target - origins, dim=-1)
+    return origins, dirs
+
+
+def test_ray_box_hits_and_misses():
+    box = torch.tensor([[-1.0, -1, -1], [1, 1, 1]])
+    o = torch.tensor([[0.0, 0, 3], [0, 0, 3], [0.2, 0.1, 0]])
+    d = torch.tensor([[0.0, 0, -1], [0, 1, 0], [0, 0, 1]])
+    near, far = ray_box(o, d, box)
+    assert torch.allclose(near[0], torch.tensor(2.0)) and torch.allclose(far[0], torch.tensor(4.0))
+    assert far[1] < near[1]  # parallel to the box, outside: a miss
+    assert near[2] == 0 and torch.allclose(far[2], torch.tensor(1.0))  # starts inside
+
+
+def test_samples_cover_the_box_chord_and_skip_empty_cells():
+    box = torch.tensor([[-0.5] * 3, [0.5] * 3])
+    o, d = random_rays(64)
+    s = sample_rays(o, d, box, step=0.01)
+    near, far = ray_box(o, d, box)
+    length = torch.zeros(64).index_add_(0, s.ray_indices, s.t_ends - s.t_starts)
+    hit = far > near
+    assert torch.allclose(length[hit], (far - near)[hit], atol=0.011)
+    occ = torch.zeros(8, 8, 8, dtype=torch.bool)
+    occ[2:6, 2:6, 2:6] = True
+    grid = OccupancyGrid(box, 8, occ)
+    s2 = sample_rays(o, d, box, step=0.01, occupancy=grid)
+    pts = s2.midpoints(o, d)
+    assert len(s2) < 0.6 * len(s) and bool((pts.abs() <= 0.25 + 1e-6).all())
+
+
+def test_composite_matches_reference_values_and_gradients():
+    o, d = random_rays(40, seed=1)
+    box = torch.tensor([[-0.5] * 3, [0.5] * 3])
+    s = sample_rays(o, d, box, step=0.02, jitter=True)
+    g = torch.Generator().manual_seed(2)
+    density = (torch.rand(len(s), generator=g) * 20).requires_grad_()
+    rgb = torch.rand(len(s), 3, generator=g).requires_grad_()
+    bg = torch.tensor([1.0, 0.5, 0.0])
+    fast = composite(density, rgb, s, 40, bg)
+    slow = composite_reference(density, rgb, s, 40, bg)
+    weights = torch.rand(3, generator=g)
+    grads = []
+    for out in (fast, slow):
+        loss = (out["rgb"] * weights).sum() + out["opacity"].sum() + 0.1 * out["depth"].sum()
+        grads.append(torch.autograd.grad(loss, (density, rgb)))
+    for key in ("rgb", "opacity", "depth"):
+        torch.testing.assert_close(fast[key], slow[key], atol=1e-5, rtol=1e-5)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+    assert fast["opacity"].max() > 0.9  # the test exercises saturated rays too

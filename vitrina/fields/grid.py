@@ -1,0 +1,128 @@
+"""The static radiance field: an explicit voxel grid of density and colour, trilinearly interpolated.
+
+Chosen by measurement (shared/notes/platform.md): on CPU, a channels-last ``(R^3, C)`` grid read with
+one concatenated 8-corner ``index_select`` is 1.4x faster than ``grid_sample`` and its backward is a
+single ``index_add``. Colour is RGB (``sh_degree=0``) or degree-1 spherical harmonics (``sh_degree=1``,
+view-dependent, 4x the colour channels). The grid grows coarse-to-fine with :meth:`GridField.upsample`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+SH_C0 = 0.28209479177387814  # real spherical-harmonics constants (degree 0 and 1)
+SH_C1 = 0.4886025119029199
+
+
+@dataclass
+class GridFieldConfig:
+    resolution: int = 128  # voxels per axis at the end of coarse-to-fine growth
+    sh_degree: int = 0  # 0: RGB, 1: view-dependent colour (4 coefficients per channel)
+    density_shift: float = -4.0  # softplus(x + shift): a fresh grid is nearly empty, smooth gradient
+
+    @property
+    def channels(self) -> int:
+        return 1 + 3 * (self.sh_degree + 1) ** 2
+
+
+def trilinear(grid: torch.Tensor, resolution: int, points01: torch.Tensor) -> torch.Tensor:
+    """Interpolate ``grid: (R^3, C)`` (x-major: index = (x*R + y)*R + z) at ``points01: (P, 3)`` in [0, 1].
+
+    Grid values sit at voxel corners spanning the unit cube, so 0 and 1 hit the outermost values.
+    Returns ``(P, C)``. Points are clamped into the cube.
+    """
+    r = resolution
+    pos = points01.clamp(0.0, 1.0) * (r - 1)
+    base = pos.floor().clamp_(max=r - 2)
+    frac = pos - base
+    b = base.long()
+    flat = (b[:, 0] * r + b[:, 1]) * r + b[:, 2]
+    # the 8 corners (dz fastest), concatenated so that one gather (one index_add in backward) does all
+    offsets = torch.tensor([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1], device=flat.device)
+    values = grid.index_select(0, (flat[None] + offsets[:, None]).reshape(-1)).view(8, -1, grid.shape[1])
+    fx, fy, fz = frac[:, 0:1], frac[:, 1:2], frac[:, 2:3]
+    gz = 1 - fz
+    c0 = (values[0] * gz + values[1] * fz) * (1 - fy) + (values[2] * gz + values[3] * fz) * fy
+    c1 = (values[4] * gz + values[5] * fz) * (1 - fy) + (values[6] * gz + values[7] * fz) * fy
+    return c0 * (1 - fx) + c1 * fx
+
+
+def trilinear_reference(grid: torch.Tensor, resolution: int, points01: torch.Tensor) -> torch.Tensor:
+    """The obviously-correct version of :func:`trilinear` via ``grid_sample`` (for tests)."""
+    vol = grid.view(resolution, resolution, resolution, -1).permute(3, 0, 1, 2)[None]  # (1, C, X, Y, Z)
+    # grid_sample's coordinate order is (W, H, D) = (z, y, x) for a (D, H, W) = (X, Y, Z) volume
+    coords = (points01.clamp(0, 1) * 2 - 1).flip(-1).view(1, -1, 1, 1, 3)
+    out = F.grid_sample(vol, coords, mode="bilinear", align_corners=True)
+    return out.view(grid.shape[1], -1).T
+
+
+def sh_to_rgb(coeffs: torch.Tensor, dirs: torch.Tensor | None, degree: int) -> torch.Tensor:
+    """``coeffs: (P, 3 * (degree+1)^2)`` channel-major, unit ``dirs: (P, 3)`` -> RGB ``(P, 3)`` in (0, 1).
+
+    Scaled so that the DC coefficient alone is the logit of the diffuse colour.
+    """
+    if degree == 0:
+        return torch.sigmoid(coeffs)
+    c = coeffs.view(-1, 3, 4)
+    x, y, z = dirs.unbind(-1)
+    basis = torch.stack([torch.full_like(x, SH_C0), -SH_C1 * y, SH_C1 * z, -SH_C1 * x], -1)  # (P, 4)
+    return torch.sigmoid((c * basis[:, None]).sum(-1) / SH_C0)
+
+
+class GridField(torch.nn.Module):
+    """Density and colour on a dense grid over ``box: (2, 3)`` (scene units).
+
+    Density and colour are separate ``(R^3, C)`` tensors: sampling first reads density alone (no
+    gradient) to find where rays terminate, then colour only where it matters.
+    """
+
+    def __init__(self, config: GridFieldConfig, box, resolution: int | None = None):
+        super().__init__()
+        self.config = config
+        self.register_buffer("box", torch.as_tensor(box, dtype=torch.float32).reshape(2, 3))
+        self.resolution = resolution or config.resolution
+        self.density = torch.nn.Parameter(torch.zeros(self.resolution ** 3, 1))
+        self.colour = torch.nn.Parameter(torch.zeros(self.resolution ** 3, config.channels - 1))
+
+    @property
+    def voxel_size(self) -> float:
+        return float((self.box[1] - self.box[0]).max()) / (self.resolution - 1)
+
+    def normalize(self, points: torch.Tensor) -> torch.Tensor:
+        return (points - self.box[0]) / (self.box[1] - self.box[0])
+
+    def density_from_raw(self, raw: torch.Tensor) -> torch.Tensor:
+        return F.softplus(raw + self.config.density_shift)
+
+    def query_density(self, points: torch.Tensor) -> torch.Tensor:
+        """``points: (P, 3)`` world -> density ``(P,)`` per scene unit."""
+        return self.density_from_raw(trilinear(self.density, self.resolution, self.normalize(points))[:, 0])
+
+    def query_rgb(self, points: torch.Tensor, dirs: torch.Tensor | None = None) -> torch.Tensor:
+        """``points: (P, 3)`` world, unit ``dirs: (P, 3)`` (None: diffuse colour) -> rgb ``(P, 3)`` in (0, 1)."""
+        degree = self.config.sh_degree
+        if dirs is None and degree > 0:  # only the DC coefficients
+            return sh_to_rgb(trilinear(self.colour[:, ::4].contiguous(), self.resolution, self.normalize(points)),
+                             None, 0)
+        return sh_to_rgb(trilinear(self.colour, self.resolution, self.normalize(points)), dirs, degree)
+
+    def query(self, points: torch.Tensor, dirs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``points: (P, 3)`` world -> density ``(P,)`` per scene unit, rgb ``(P, 3)`` in (0, 1)."""
+        return self.query_density(points), self.query_rgb(points, dirs)
+
+    @torch.no_grad()
+    def upsample(self, resolution: int) -> None:
+        """Grow to ``resolution`` voxels per axis by trilinear resampling (same function, finer grid)."""
+        r = self.resolution
+        for name in ("density", "colour"):
+            vol = getattr(self, name).view(r, r, r, -1).permute(3, 0, 1, 2)[None]
+            vol = F.interpolate(vol, size=(resolution,) * 3, mode="trilinear", align_corners=True)
+            setattr(self, name, torch.nn.Parameter(vol[0].permute(1, 2, 3, 0).reshape(-1, vol.shape[1]).contiguous()))
+        self.resolution = resolution
+
+    def dense_density(self) -> torch.Tensor:
+        """Density at every grid vertex, ``(R, R, R)``."""
+        r = self.resolution
+        return self.density_from_raw(self.density[:, 0]).view(r, r, r)

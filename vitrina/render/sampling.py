@@ -1,0 +1,111 @@
+"""Where to evaluate a field along rays: clip to the scene box, march in fixed steps, keep only the
+samples inside occupied cells of a coarse occupancy grid, and pack them (no padding per ray).
+
+Empty-space skipping is the single biggest lever on CPU (4-8x, shared/notes/platform.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+def ray_box(origins: torch.Tensor, dirs: torch.Tensor, box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Slab test. ``origins, dirs: (R, 3)``, ``box: (2, 3)`` -> ``t_near, t_far: (R,)`` (far < near: miss).
+
+    ``t`` is in units of ``dirs``' length; t_near is clamped at 0 (cameras may sit inside the box).
+    """
+    inv = 1.0 / torch.where(dirs.abs() < 1e-12, torch.full_like(dirs, 1e-12), dirs)
+    t0, t1 = (box[0] - origins) * inv, (box[1] - origins) * inv
+    t_near = torch.minimum(t0, t1).amax(-1).clamp(min=0.0)
+    t_far = torch.maximum(t0, t1).amin(-1)
+    return t_near, t_far
+
+
+@dataclass
+class RaySamples:
+    """Packed samples: sample k lies on ray ``ray_indices[k]`` between ``t_starts[k]`` and ``t_ends[k]``.
+
+    Samples of a ray are contiguous and ordered front to back (required by :func:`composite`).
+    """
+
+    ray_indices: torch.Tensor  # (S,) long
+    t_starts: torch.Tensor  # (S,)
+    t_ends: torch.Tensor  # (S,)
+
+    def __len__(self) -> int:
+        return self.ray_indices.shape[0]
+
+    def midpoints(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        t = 0.5 * (self.t_starts + self.t_ends)
+        return origins[self.ray_indices] + t[:, None] * dirs[self.ray_indices]
+
+
+class OccupancyGrid:
+    """A boolean ``(G, G, G)`` grid over ``box``: False cells are known empty and never sampled."""
+
+    def __init__(self, box: torch.Tensor, resolution: int = 64, occupied: torch.Tensor | None = None):
+        self.box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
+        self.resolution = resolution
+        self.occupied = (torch.ones((resolution,) * 3, dtype=torch.bool) if occupied is None
+                         else occupied.reshape((resolution,) * 3).bool())
+
+    def cell_centers(self) -> torch.Tensor:
+        """World positions of all cell centres, ``(G^3, 3)`` in x-major order."""
+        g = self.resolution
+        ticks = (torch.arange(g, dtype=torch.float32) + 0.5) / g
+        grid = torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3)
+        return self.box[0] + grid * (self.box[1] - self.box[0])
+
+    def lookup(self, points: torch.Tensor) -> torch.Tensor:
+        """Occupancy at world ``points: (P, 3)`` -> bool ``(P,)``; outside the box is empty."""
+        rel = (points - self.box[0]) / (self.box[1] - self.box[0])
+        inside = ((rel >= 0) & (rel < 1)).all(-1)
+        idx = (rel.clamp(0, 1 - 1e-6) * self.resolution).long()
+        g = self.resolution
+        return inside & self.occupied.view(-1)[(idx[:, 0] * g + idx[:, 1]) * g + idx[:, 2]]
+
+    @property
+    def fraction(self) -> float:
+        return float(self.occupied.float().mean())
+
+
+@torch.no_grad()
+def sample_rays(origins: torch.Tensor, dirs: torch.Tensor, box: torch.Tensor, step: float,
+                occupancy: OccupancyGrid | None = None, near: float = 0.0,
+                jitter: bool = False, chunk: int = 256) -> RaySamples:
+    """March every ray through ``box`` in steps of ``step`` (scene units) and keep occupied samples.
+
+    ``dirs`` need not be unit length: steps are measured in world distance. Steps sit on a grid of
+    ``t`` that starts at the box entry; ``jitter`` shifts each ray's grid by a random fraction of a
+    step (training: anti-aliasing in depth). Returns packed :class:`RaySamples`, ``t`` in units of
+    ``dirs``. Rays are processed in chunks to bound memory.
+    """
+    norms = dirs.norm(dim=-1)
+    t_near, t_far = ray_box(origins, dirs, box)
+    t_near = torch.maximum(t_near, near / norms)
+    dt = step / norms  # (R,) step in t units
+    n_steps = ((t_far - t_near) / dt).ceil().clamp(min=0).long()
+    offsets = torch.rand_like(t_near) if jitter else torch.full_like(t_near, 0.5)
+    pieces = []
+    for start in range(0, len(origins), chunk):
+        sl = slice(start, start + chunk)
+        m = int(n_steps[sl].max()) if len(n_steps[sl]) else 0
+        if m == 0:
+            continue
+        k = torch.arange(m, dtype=torch.float32)
+        mid = t_near[sl, None] + (k[None] + offsets[sl, None]) * dt[sl, None]  # (r, m) sample centres
+        valid = k[None] < n_steps[sl, None]
+        valid &= mid < t_far[sl, None]
+        if occupancy is not None:
+            pts = origins[sl, None] + mid[..., None] * dirs[sl, None]
+            valid &= occupancy.lookup(pts.view(-1, 3)).view(valid.shape)
+        rows, cols = valid.nonzero(as_tuple=True)
+        t_mid = mid[rows, cols]
+        half = 0.5 * dt[sl][rows]
+        pieces.append((rows + start, t_mid - half, t_mid + half))
+    if not pieces:
+        empty = torch.zeros(0)
+        return RaySamples(empty.long(), empty, empty)
+    ray_indices, t_starts, t_ends = (torch.cat(p) for p in zip(*pieces))
+    return RaySamples(ray_indices, t_starts, t_ends)
