@@ -13,7 +13,7 @@ from vitrina.errors import VitrinaError
 
 # Verb -> (one-line description, issue that builds it, or None once it exists).
 VERBS = {
-    "process": ("photos or a video -> a posed, normalised scene/ (COLMAP SfM via pycolmap)", 3),
+    "process": ("photos or a video -> a posed, normalised scene/ (COLMAP SfM via pycolmap)", None),
     "segment": ("product / stand / background label maps for a scene", 5),
     "train": ("optimise a radiance field on a scene (static, or --dynamic)", 4),
     "compose": ("place a dynamic object in a static scene from 4+ marker points", 8),
@@ -28,6 +28,7 @@ VERBS = {
 }
 
 EPILOG = """examples:
+  vitrina process photos/ -o scene/
   vitrina info ../shared/data/blender_lego_400
   vitrina info scene/ --json
 """
@@ -51,6 +52,22 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("path", type=Path, help="a dataset folder or file (any format vitrina reads)")
     info.add_argument("--format", help="skip detection: nerfstudio, blender, dnerf-npz, llff, neus, colmap")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    process = verbs.choices["process"]
+    process.epilog = ("examples:\n  vitrina process photos/ -o scene/\n"
+                      "  vitrina process clip.mp4 -o scene/ --frames 30 --max-size 1024 --overwrite")
+    process.add_argument("input", type=Path, help="a folder of JPG/PNG photos, or an mp4/mov video")
+    process.add_argument("-o", "--out", type=Path, default=Path("scene"), help="output scene folder (default: scene)")
+    process.add_argument("--frames", type=int, default=20, help="frames to take from a video (default: 20)")
+    process.add_argument("--max-size", type=int, default=800, help="long side of the output images, px (default: 800)")
+    process.add_argument("--matcher", default="auto", choices=["auto", "exhaustive", "sequential"],
+                         help="feature matching (default: exhaustive for photos, sequential for video)")
+    process.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                         choices=["SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"],
+                         help="COLMAP camera model shared by all images (default: SIMPLE_RADIAL)")
+    process.add_argument("--keep-blurry", action="store_true", help="keep blurred photos (flagged) instead of dropping them")
+    process.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    process.add_argument("--json", action="store_true", help="print the capture report as JSON")
     return parser
 
 
@@ -77,7 +94,25 @@ def cmd_info(args) -> int:
     return 0
 
 
-COMMANDS = {"info": cmd_info}
+def cmd_process(args) -> int:
+    from vitrina.capture import REPORT_NAME, CaptureConfig, process
+
+    config = CaptureConfig(frames=args.frames, max_size=args.max_size, matcher=args.matcher,
+                           camera_model=args.camera_model, drop_blurry=not args.keep_blurry,
+                           overwrite=args.overwrite)
+    report = process(args.input, args.out, config, log=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    counts, sfm = report["counts"], report["sfm"]
+    print(f"{args.out}: {counts['registered']} of {counts['images']} images registered "
+          f"({counts['dropped']} dropped, {counts['not_registered']} not placed), {sfm['points']} points, "
+          f"reprojection error {sfm['mean_reprojection_error_px']:.2f} px, {report['timings_s']['total']:.0f} s; "
+          f"details in {args.out / REPORT_NAME}")
+    return 0
+
+
+COMMANDS = {"info": cmd_info, "process": cmd_process}
 
 
 def main(argv: list[str] | None = None) -> int:

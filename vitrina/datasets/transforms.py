@@ -276,21 +276,21 @@ def write_scene(scene: Scene, out_dir: Path, overwrite: bool = False) -> Path:
             "depth_scale": depth_scale,
             "semantic_classes": {str(k): v for k, v in scene.mask_classes.items()},
             "background": scene.background.tolist(),
-            "metadata": _jsonable({"source_format": scene.format} | scene.metadata),
+            "metadata": jsonable({"source_format": scene.format} | scene.metadata),
         }
         with open(tmp / "transforms.json", "w") as f:
             json.dump(meta, f, indent=2)
         for sub in ("masks", "depth"):
             if not any((tmp / sub).iterdir()):
                 (tmp / sub).rmdir()
-        _replace_dir(tmp, out_dir)
+        replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
 
 
-def _replace_dir(new: Path, target: Path) -> None:
+def replace_dir(new: Path, target: Path) -> None:
     """Move ``new`` to ``target``; an existing ``target`` is removed only after the move succeeded."""
     old = None
     if target.exists():
@@ -310,11 +310,11 @@ def save_png(path: Path, array: np.ndarray) -> None:
     Image.fromarray(array).save(path)
 
 
-def _jsonable(value):
+def jsonable(value):
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
