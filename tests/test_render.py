@@ -1,7 +1,10 @@
 """Packed sampling and compositing against slow, obviously-correct references: values and gradients."""
+import pytest
 import torch
 
-from vitrina.render import OccupancyGrid, composite, composite_reference, ray_box, sample_rays
+from vitrina.fields.grid import GridField, GridFieldConfig
+from vitrina.render import OccupancyGrid, composite, composite_reference, ray_box, render_rays, sample_rays
+from vitrina.render.fused import render_rays_fused
 
 
 def random_rays(n, seed=0):
@@ -58,3 +61,30 @@ def test_composite_matches_reference_values_and_gradients():
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
     assert fast["opacity"].max() > 0.9  # the test exercises saturated rays too
+
+
+@pytest.mark.parametrize("sh_degree", [0, 1])
+def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree):
+    torch.manual_seed(0)
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    field = GridField(GridFieldConfig(resolution=24, sh_degree=sh_degree), box)
+    with torch.no_grad():
+        field.density.copy_(torch.randn_like(field.density) * 3 + 2)
+        field.colour.copy_(torch.randn_like(field.colour))
+    occupancy = OccupancyGrid(box, 8, torch.rand(8, 8, 8) > 0.3)
+    o, d = random_rays(300, seed=3)
+    o = o * 1.5
+    background = torch.tensor([1.0, 0.5, 0.2])
+    results = []
+    for render in (render_rays, render_rays_fused):
+        field.zero_grad()
+        out = render(field, o, d, 0.03, occupancy, background, early_stop=1e-2)
+        loss = (out["rgb"] * torch.tensor([0.3, -0.7, 0.2])).sum() + 0.1 * out["depth"].sum() + out["opacity"].sum()
+        loss.backward()
+        results.append((out["rgb"], out["depth"], out["opacity"], field.density.grad.clone(),
+                        field.colour.grad.clone(), out["samples_per_ray"]))
+    slow, fast = results
+    for a, b in zip(slow[:5], fast[:5]):
+        torch.testing.assert_close(b.detach(), a.detach(), atol=2e-5, rtol=1e-4)
+    assert slow[5] == pytest.approx(fast[5]) and slow[5] > 5  # same samples, and enough of them
+    assert slow[2].max() > 0.5 and slow[2].min() < 0.1  # both opaque and clear rays are exercised

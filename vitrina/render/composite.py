@@ -12,21 +12,13 @@ def composite(density: torch.Tensor, rgb: torch.Tensor, samples, n_rays: int,
     :class:`~vitrina.render.sampling.RaySamples` of unit-length rays (so ``t`` is in scene units),
     contiguous and front to back per ray.
 
-    Transmittance uses a per-ray exclusive cumulative sum: one global cumsum of ``sigma * delta`` minus
-    its value at each ray's first sample. The cumsum runs in float64 because over hundreds of
-    thousands of samples a float32 running sum loses the per-ray differences.
+    Transmittance comes from :func:`optical_depth_before`, a packed per-ray exclusive cumsum.
     Returns ``rgb (R, 3)``, ``opacity (R,)``, ``depth (R,)`` (expected distance; 0 where empty) and
     ``weights (S,)``.
     """
     ray = samples.ray_indices
-    delta = samples.t_ends - samples.t_starts
-    tau = density * delta  # optical thickness of each interval
-    excl = torch.cumsum(tau.double(), 0) - tau.double()  # exclusive cumsum over all samples
-    first = torch.ones_like(ray, dtype=torch.bool)
-    first[1:] = ray[1:] != ray[:-1]
-    seg_start = torch.cummax(torch.where(first, torch.arange(len(ray)), torch.zeros_like(ray)), 0).values
-    excl = (excl - excl[seg_start]).to(tau.dtype)
-    trans = torch.exp(-excl)
+    tau = density * (samples.t_ends - samples.t_starts)  # optical thickness of each interval
+    trans = torch.exp(-optical_depth_before(tau, ray))
     alpha = 1.0 - torch.exp(-tau)
     weights = trans * alpha
     t_mid = 0.5 * (samples.t_starts + samples.t_ends)
@@ -55,3 +47,25 @@ def composite_reference(density: torch.Tensor, rgb: torch.Tensor, samples, n_ray
     if background is not None:
         out_rgb = out_rgb + (1.0 - opacity)[:, None] * background
     return {"rgb": out_rgb, "opacity": opacity, "depth": depth}
+
+
+def optical_depth_before(tau: torch.Tensor, ray: torch.Tensor) -> torch.Tensor:
+    """Per-ray exclusive cumulative sum of ``tau: (S,)`` over packed, contiguous rays ``ray: (S,)``.
+
+    One global cumsum minus its value at each ray's first sample, in float64: over hundreds of
+    thousands of samples a float32 running sum would lose the per-ray differences.
+    """
+    tau64 = tau.double()
+    excl = torch.cumsum(tau64, 0) - tau64
+    first = torch.ones_like(ray, dtype=torch.bool)
+    first[1:] = ray[1:] != ray[:-1]
+    seg_start = torch.cummax(torch.where(first, torch.arange(len(ray)), torch.zeros_like(ray)), 0).values
+    return (excl - excl[seg_start]).to(tau.dtype)
+
+
+@torch.no_grad()
+def transmittance_mask(density: torch.Tensor, samples, threshold: float) -> torch.Tensor:
+    """bool ``(S,)``: samples whose transmittance on arrival is still >= ``threshold`` (early ray
+    termination: what lies behind an opaque surface cannot change the pixel by more than that)."""
+    tau = density * (samples.t_ends - samples.t_starts)
+    return torch.exp(-optical_depth_before(tau, samples.ray_indices)) >= threshold

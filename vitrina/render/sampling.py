@@ -36,6 +36,10 @@ class RaySamples:
     def __len__(self) -> int:
         return self.ray_indices.shape[0]
 
+    def __getitem__(self, keep: torch.Tensor) -> "RaySamples":
+        """The samples selected by a bool mask or index tensor (order, hence packing, is kept)."""
+        return RaySamples(self.ray_indices[keep], self.t_starts[keep], self.t_ends[keep])
+
     def midpoints(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         t = 0.5 * (self.t_starts + self.t_ends)
         return origins[self.ray_indices] + t[:, None] * dirs[self.ray_indices]

@@ -1,0 +1,227 @@
+"""The fast path of :func:`vitrina.render.render_rays` for :class:`~vitrina.fields.grid.GridField`:
+one Numba kernel marches each ray through the grid (occupancy skipping, trilinear lookups,
+compositing, early termination) and a second one re-marches it to accumulate exact gradients.
+
+Why hand-written: the PyTorch path materialises every sample, corner index and weight as tensors and
+its backward is a scattered ``index_add`` (~90 ns a row here); fused per-ray loops touch each sample
+once and keep the chain rule in registers. Tests hold it to the PyTorch path, values and gradients.
+
+The gradient of one ray's outputs ``o = (rgb, depth, opacity)`` with respect to sample i's density is
+``delta * (T_{i+1} v_i - (o - A_i))`` with ``v_i = (rgb_i, t_i, 1)`` and ``A_i`` the outputs
+composited up to and including sample i (the classic Plenoxels identity), so the backward pass
+needs only the forward outputs and one more front-to-back march.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+from vitrina.fields.grid import SH_C0, SH_C1
+from vitrina.render.sampling import OccupancyGrid, ray_box
+
+N_OUT = 5  # rgb, depth, opacity
+SH_RATIO = SH_C1 / SH_C0
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _corners(px, py, pz, bmin, bsize, r):
+    """Flat index of the low corner and the fractional position of a world point in an r^3 grid."""
+    gx = min(max((px - bmin[0]) / bsize[0], 0.0), 1.0) * (r - 1)
+    gy = min(max((py - bmin[1]) / bsize[1], 0.0), 1.0) * (r - 1)
+    gz = min(max((pz - bmin[2]) / bsize[2], 0.0), 1.0) * (r - 1)
+    ix, iy, iz = min(int(gx), r - 2), min(int(gy), r - 2), min(int(gz), r - 2)
+    return (ix * r + iy) * r + iz, gx - ix, gy - iy, gz - iz
+
+
+@njit(inline="always", cache=True)
+def _occupied(px, py, pz, bmin, bsize, occ, g):
+    fx, fy, fz = (px - bmin[0]) / bsize[0], (py - bmin[1]) / bsize[1], (pz - bmin[2]) / bsize[2]
+    if fx < 0 or fy < 0 or fz < 0 or fx >= 1 or fy >= 1 or fz >= 1:
+        return False
+    return occ[(int(fx * g) * g + int(fy * g)) * g + int(fz * g)]
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _weights(fx, fy, fz, w):
+    """Trilinear weights of the 8 corners, dz fastest (the order of fields.grid.trilinear)."""
+    k = 0
+    for a in range(2):
+        wa = fx if a else 1.0 - fx
+        for b in range(2):
+            wb = fy if b else 1.0 - fy
+            for c in range(2):
+                w[k] = wa * wb * (fz if c else 1.0 - fz)
+                k += 1
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _basis(dx, dy, dz, degree, basis):
+    basis[0] = 1.0
+    if degree == 1:
+        basis[1] = -SH_RATIO * dy
+        basis[2] = SH_RATIO * dz
+        basis[3] = -SH_RATIO * dx
+
+
+@njit(fastmath=True, cache=True)
+def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og,
+           step, shift, thr, bg, out, grad_out, grad_density, grad_colour, backward):
+    """Forward (``backward=False``: writes ``out[ray]``) or backward (accumulates gradients) of one ray."""
+    corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    w = np.empty(8, np.float32)
+    basis = np.empty(4, np.float32)
+    ncoef = (degree + 1) * (degree + 1)
+    rgb = np.empty(3, np.float32)
+    coef = np.empty(12, np.float32)
+    ox, oy, oz = origins[ray, 0], origins[ray, 1], origins[ray, 2]
+    dx, dy, dz = dirs[ray, 0], dirs[ray, 1], dirs[ray, 2]
+    _basis(dx, dy, dz, degree, basis)
+    tn, tf = t_near[ray], t_far[ray]
+    n_steps = int(math.ceil((tf - tn) / step)) if tf > tn else 0
+    trans = 1.0
+    acc = np.zeros(N_OUT, np.float32)
+    count = 0
+    for k in range(n_steps):
+        t = tn + (k + offsets[ray]) * step
+        if t >= tf:
+            break
+        px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        if not _occupied(px, py, pz, bmin, bsize, occ, og):
+            continue
+        if trans < thr:
+            break
+        base, fx, fy, fz = _corners(px, py, pz, bmin, bsize, r)
+        _weights(fx, fy, fz, w)
+        raw = 0.0
+        for c in range(8):
+            raw += w[c] * density[base + corner_off[c]]
+        x = raw + shift
+        sigma = x if x > 20.0 else math.log1p(math.exp(x))
+        for j in range(3 * ncoef):
+            coef[j] = 0.0
+        for c in range(8):
+            idx = base + corner_off[c]
+            for j in range(3 * ncoef):
+                coef[j] += w[c] * colour[idx, j]
+        for ch in range(3):
+            logit = 0.0
+            for j in range(ncoef):
+                logit += basis[j] * coef[ch * ncoef + j]
+            rgb[ch] = 1.0 / (1.0 + math.exp(-logit))
+        alpha = 1.0 - math.exp(-sigma * step)
+        weight = trans * alpha
+        trans_next = trans * (1.0 - alpha)
+        count += 1
+        acc[0] += weight * rgb[0]
+        acc[1] += weight * rgb[1]
+        acc[2] += weight * rgb[2]
+        acc[3] += weight * t
+        acc[4] += weight
+        if backward:
+            gr = grad_out[ray]
+            total = out[ray]
+            # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
+            gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
+            grest = 0.0
+            for j in range(N_OUT):
+                grest += gr[j] * (total[j] - acc[j])
+            d_sigma = step * (trans_next * gv - grest)
+            d_raw = d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
+            for c in range(8):
+                idx = base + corner_off[c]
+                grad_density[idx] += w[c] * d_raw
+            for ch in range(3):
+                d_logit = gr[ch] * weight * rgb[ch] * (1.0 - rgb[ch])
+                for j in range(ncoef):
+                    d_coef = d_logit * basis[j]
+                    for c in range(8):
+                        grad_colour[base + corner_off[c], ch * ncoef + j] += w[c] * d_coef
+        trans = trans_next
+    if not backward:
+        for ch in range(3):
+            acc[ch] += trans * bg[ch]
+        for j in range(N_OUT):
+            out[ray, j] = acc[j]
+    return count
+
+
+@njit(parallel=True, cache=True)
+def _forward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og, step,
+             shift, thr, bg, out, counts):
+    dummy_g = np.zeros((1, N_OUT), np.float32)
+    dummy_d = np.zeros(1, np.float32)
+    dummy_c = np.zeros((1, 1), np.float32)
+    for ray in prange(origins.shape[0]):
+        counts[ray] = _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin,
+                             bsize, occ, og, step, shift, thr, bg, out, dummy_g, dummy_d, dummy_c, False)
+
+
+@njit(parallel=True, cache=True)
+def _backward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og, step,
+              shift, thr, bg, out, grad_out, grad_density, grad_colour):
+    """Rays split into one contiguous chunk per buffer; each chunk accumulates into its own buffer."""
+    n_chunks = grad_density.shape[0]
+    n = origins.shape[0]
+    for chunk in prange(n_chunks):
+        for ray in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
+            _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og,
+                   step, shift, thr, bg, out, grad_out, grad_density[chunk], grad_colour[chunk], True)
+
+
+class _FusedRender(torch.autograd.Function):
+    """``(density (R^3, 1), colour (R^3, C))`` -> ``outputs (N, 5)``, ``samples (N,)`` per ray."""
+
+    @staticmethod
+    def forward(ctx, density, colour, args):
+        n = args["origins"].shape[0]
+        out, counts = np.zeros((n, N_OUT), np.float32), np.zeros(n, np.int64)
+        _forward(*_kernel_args(args, density, colour), out, counts)
+        ctx.args, ctx.out = args, out
+        ctx.save_for_backward(density, colour)
+        counts = torch.from_numpy(counts)
+        ctx.mark_non_differentiable(counts)
+        return torch.from_numpy(out), counts
+
+    @staticmethod
+    def backward(ctx, grad_out, _grad_counts):
+        density, colour = ctx.saved_tensors
+        n_chunks = numba.get_num_threads()
+        grad_d = np.zeros((n_chunks, density.shape[0]), np.float32)
+        grad_c = np.zeros((n_chunks,) + tuple(colour.shape), np.float32)
+        gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
+        _backward(*_kernel_args(ctx.args, density, colour), ctx.out, gr, grad_d, grad_c)
+        return torch.from_numpy(grad_d.sum(0)).view_as(density), torch.from_numpy(grad_c.sum(0)), None
+
+
+def _kernel_args(args, density, colour):
+    return (args["origins"], args["dirs"], args["t_near"], args["t_far"], args["offsets"],
+            density.detach().numpy().reshape(-1), colour.detach().numpy(), args["r"], args["degree"],
+            args["bmin"], args["bsize"], args["occ"], args["g"], args["step"], args["shift"], args["thr"],
+            args["bg"])
+
+
+def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
+                      occupancy: OccupancyGrid | None = None, background: torch.Tensor | None = None,
+                      jitter: bool = False, early_stop: float = 1e-3) -> dict[str, torch.Tensor]:
+    """Same contract as :func:`vitrina.render.render_rays` (CPU tensors, float32, unit ``dirs``)."""
+    t_near, t_far = ray_box(origins, dirs, field.box)
+    offsets = torch.rand(len(origins)) if jitter else torch.full((len(origins),), 0.5)
+    occ = occupancy if occupancy is not None else OccupancyGrid(field.box, 1)
+    box = field.box.numpy().astype(np.float32)
+    args = {
+        "origins": np.ascontiguousarray(origins.numpy(), np.float32),
+        "dirs": np.ascontiguousarray(dirs.numpy(), np.float32),
+        "t_near": t_near.numpy().astype(np.float32), "t_far": t_far.numpy().astype(np.float32),
+        "offsets": offsets.numpy().astype(np.float32), "r": field.resolution, "degree": field.config.sh_degree,
+        "bmin": box[0], "bsize": box[1] - box[0], "occ": occ.occupied.reshape(-1).numpy(),
+        "g": occ.resolution, "step": float(step), "shift": float(field.config.density_shift),
+        "thr": float(early_stop), "bg": (background if background is not None else torch.zeros(3)).numpy().astype(
+            np.float32),
+    }
+    out, counts = _FusedRender.apply(field.density, field.colour, args)
+    return {"rgb": out[:, :3], "depth": out[:, 3], "opacity": out[:, 4],
+            "samples_per_ray": float(counts.float().mean()) if len(counts) else 0.0}

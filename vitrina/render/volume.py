@@ -1,0 +1,30 @@
+"""Render rays through any field that has ``box``, ``query_density(points)`` and ``query_rgb(points, dirs)``."""
+from __future__ import annotations
+
+import torch
+
+from vitrina.render.composite import composite, transmittance_mask
+from vitrina.render.sampling import OccupancyGrid, sample_rays
+
+
+def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
+                occupancy: OccupancyGrid | None = None, background: torch.Tensor | None = None,
+                jitter: bool = False, early_stop: float = 1e-3) -> dict[str, torch.Tensor]:
+    """Volume-render unit-length rays ``origins, dirs: (R, 3)`` -> ``rgb (R, 3)``, ``opacity (R,)``,
+    ``depth (R,)`` (distance along the ray, scene units), ``samples_per_ray`` (float).
+
+    Two passes: density alone (no gradient) finds where each ray's transmittance falls below
+    ``early_stop``; density and colour, with gradients, are then evaluated only before that point.
+    On opaque products this removes most samples behind the first surface.
+    """
+    samples = sample_rays(origins, dirs, field.box, step, occupancy, jitter=jitter)
+    if early_stop > 0 and len(samples):
+        with torch.no_grad():
+            density = field.query_density(samples.midpoints(origins, dirs))
+        samples = samples[transmittance_mask(density, samples, early_stop)]
+    points = samples.midpoints(origins, dirs)
+    density = field.query_density(points)
+    rgb = field.query_rgb(points, dirs[samples.ray_indices])
+    out = composite(density, rgb, samples, len(origins), background)
+    out["samples_per_ray"] = len(samples) / max(len(origins), 1)
+    return out
