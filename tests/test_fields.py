@@ -31,3 +31,19 @@ def test_upsample_keeps_the_function():
     assert field.colour.shape == (15 ** 3, 12) and field.density.shape == (15 ** 3, 1)
     torch.testing.assert_close(before[0], after[0], atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(before[1], after[1], atol=1e-4, rtol=1e-4)
+
+
+def test_checkpoint_round_trip_is_exact(tmp_path):
+    from vitrina.render import OccupancyGrid
+    from vitrina.train.checkpoint import load_field, save_field
+
+    field = GridField(GridFieldConfig(resolution=10, sh_degree=1), [[-1.0, -2, -1], [1.0, 2, 1]])
+    with torch.no_grad():
+        field.density.normal_()
+        field.colour.normal_()
+    occ = OccupancyGrid(field.box, 4, torch.rand(4, 4, 4) > 0.5)
+    save_field(tmp_path / "run" / "checkpoints" / "field.pt", field, occ, {"step": 7})
+    loaded, occ2, extra = load_field(tmp_path / "run")
+    assert extra == {"step": 7} and loaded.config == field.config and loaded.resolution == 10
+    assert torch.equal(loaded.density, field.density) and torch.equal(loaded.colour, field.colour)
+    assert torch.equal(occ2.occupied, occ.occupied) and torch.equal(loaded.box, field.box)

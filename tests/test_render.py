@@ -74,17 +74,18 @@ def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree):
     occupancy = OccupancyGrid(box, 8, torch.rand(8, 8, 8) > 0.3)
     o, d = random_rays(300, seed=3)
     o = o * 1.5
-    background = torch.tensor([1.0, 0.5, 0.2])
+    background = torch.rand(300, 3, requires_grad=True)  # per ray, e.g. from an environment map
     results = []
     for render in (render_rays, render_rays_fused):
         field.zero_grad()
+        background.grad = None
         out = render(field, o, d, 0.03, occupancy, background, early_stop=1e-2)
         loss = (out["rgb"] * torch.tensor([0.3, -0.7, 0.2])).sum() + 0.1 * out["depth"].sum() + out["opacity"].sum()
         loss.backward()
         results.append((out["rgb"], out["depth"], out["opacity"], field.density.grad.clone(),
-                        field.colour.grad.clone(), out["samples_per_ray"]))
+                        field.colour.grad.clone(), background.grad.clone(), out["samples_per_ray"]))
     slow, fast = results
-    for a, b in zip(slow[:5], fast[:5]):
+    for a, b in zip(slow[:6], fast[:6]):
         torch.testing.assert_close(b.detach(), a.detach(), atol=2e-5, rtol=1e-4)
-    assert slow[5] == pytest.approx(fast[5]) and slow[5] > 5  # same samples, and enough of them
+    assert slow[6] == pytest.approx(fast[6]) and slow[6] > 5  # same samples, and enough of them
     assert slow[2].max() > 0.5 and slow[2].min() < 0.1  # both opaque and clear rays are exercised

@@ -143,7 +143,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
         trans = trans_next
     if not backward:
         for ch in range(3):
-            acc[ch] += trans * bg[ch]
+            acc[ch] += trans * bg[ray, ch]
         for j in range(N_OUT):
             out[ray, j] = acc[j]
     return count
@@ -173,14 +173,15 @@ def _backward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree,
 
 
 class _FusedRender(torch.autograd.Function):
-    """``(density (R^3, 1), colour (R^3, C))`` -> ``outputs (N, 5)``, ``samples (N,)`` per ray."""
+    """``(density (R^3, 1), colour (R^3, C), background (N, 3))`` -> ``outputs (N, 5)``, ``samples (N,)``."""
 
     @staticmethod
-    def forward(ctx, density, colour, args):
+    def forward(ctx, density, colour, background, args):
         n = args["origins"].shape[0]
         out, counts = np.zeros((n, N_OUT), np.float32), np.zeros(n, np.int64)
-        _forward(*_kernel_args(args, density, colour), out, counts)
-        ctx.args, ctx.out = args, out
+        bg = np.ascontiguousarray(background.detach().numpy(), dtype=np.float32)
+        _forward(*_kernel_args(args, density, colour), bg, out, counts)
+        ctx.args, ctx.out, ctx.bg = args, out, bg
         ctx.save_for_backward(density, colour)
         counts = torch.from_numpy(counts)
         ctx.mark_non_differentiable(counts)
@@ -193,21 +194,29 @@ class _FusedRender(torch.autograd.Function):
         grad_d = np.zeros((n_chunks, density.shape[0]), np.float32)
         grad_c = np.zeros((n_chunks,) + tuple(colour.shape), np.float32)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
-        _backward(*_kernel_args(ctx.args, density, colour), ctx.out, gr, grad_d, grad_c)
-        return torch.from_numpy(grad_d.sum(0)).view_as(density), torch.from_numpy(grad_c.sum(0)), None
+        _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c)
+        for k in range(1, n_chunks):  # in place: numpy's sum(0) over huge arrays is 5-20x slower here
+            grad_d[0] += grad_d[k]
+            grad_c[0] += grad_c[k]
+        # the background shows through what the ray leaves: d rgb / d background = 1 - opacity
+        grad_bg = grad_out[:, :3] * (1.0 - torch.from_numpy(ctx.out[:, 4:5]))
+        return torch.from_numpy(grad_d[0]).view_as(density), torch.from_numpy(grad_c[0]), grad_bg, None
 
 
 def _kernel_args(args, density, colour):
     return (args["origins"], args["dirs"], args["t_near"], args["t_far"], args["offsets"],
             density.detach().numpy().reshape(-1), colour.detach().numpy(), args["r"], args["degree"],
-            args["bmin"], args["bsize"], args["occ"], args["g"], args["step"], args["shift"], args["thr"],
-            args["bg"])
+            args["bmin"], args["bsize"], args["occ"], args["g"], args["step"], args["shift"], args["thr"])
 
 
 def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
                       occupancy: OccupancyGrid | None = None, background: torch.Tensor | None = None,
                       jitter: bool = False, early_stop: float = 1e-3) -> dict[str, torch.Tensor]:
-    """Same contract as :func:`vitrina.render.render_rays` (CPU tensors, float32, unit ``dirs``)."""
+    """Same contract as :func:`vitrina.render.render_rays` (CPU tensors, float32, unit ``dirs``).
+
+    ``background`` is ``(3,)`` or per ray ``(N, 3)`` (e.g. an environment map looked up by direction);
+    gradients flow into it when it requires them.
+    """
     t_near, t_far = ray_box(origins, dirs, field.box)
     offsets = torch.rand(len(origins)) if jitter else torch.full((len(origins),), 0.5)
     occ = occupancy if occupancy is not None else OccupancyGrid(field.box, 1)
@@ -219,9 +228,11 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         "offsets": offsets.numpy().astype(np.float32), "r": field.resolution, "degree": field.config.sh_degree,
         "bmin": box[0], "bsize": box[1] - box[0], "occ": occ.occupied.reshape(-1).numpy(),
         "g": occ.resolution, "step": float(step), "shift": float(field.config.density_shift),
-        "thr": float(early_stop), "bg": (background if background is not None else torch.zeros(3)).numpy().astype(
-            np.float32),
+        "thr": float(early_stop),
     }
-    out, counts = _FusedRender.apply(field.density, field.colour, args)
+    if background is None:
+        background = torch.zeros(3)
+    background = background.expand(len(origins), 3) if background.dim() == 1 else background
+    out, counts = _FusedRender.apply(field.density, field.colour, background, args)
     return {"rgb": out[:, :3], "depth": out[:, 3], "opacity": out[:, 4],
             "samples_per_ray": float(counts.float().mean()) if len(counts) else 0.0}

@@ -1,0 +1,58 @@
+"""Field checkpoints: one ``.pt`` file holding the field's config, box, resolution, tensors and the
+occupancy grid, written atomically (temp file + rename) so an interrupted save never corrupts a run."""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from vitrina.errors import VitrinaError
+from vitrina.fields.grid import GridField, GridFieldConfig
+from vitrina.render import OccupancyGrid
+
+CHECKPOINT_VERSION = 1
+
+
+def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = None, extra: dict | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        "version": CHECKPOINT_VERSION,
+        "kind": "grid",
+        "config": asdict(field.config),
+        "box": field.box.clone(),
+        "resolution": field.resolution,
+        "density": field.density.detach().clone(),
+        "colour": field.colour.detach().clone(),
+        "occupancy": None if occupancy is None else occupancy.occupied.clone(),
+        "extra": extra or {},
+    }
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_field(path: Path) -> tuple[GridField, OccupancyGrid | None, dict]:
+    """A saved field (``path``: a ``.pt`` file, or a run folder whose ``checkpoints/field.pt`` it reads)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoints" / "field.pt"
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise VitrinaError(f"no field checkpoint at {path}; train one first (vitrina train)") from None
+    except Exception as exc:  # torch raises several types for damaged files
+        raise VitrinaError(f"cannot read checkpoint {path}: {exc}") from None
+    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION or state.get("kind") != "grid":
+        raise VitrinaError(f"{path} is not a vitrina field checkpoint of version {CHECKPOINT_VERSION}")
+    field = GridField(GridFieldConfig(**state["config"]), state["box"], resolution=state["resolution"])
+    with torch.no_grad():
+        field.density.copy_(state["density"])
+        field.colour.copy_(state["colour"])
+    occupancy = None
+    if state["occupancy"] is not None:
+        occupancy = OccupancyGrid(state["box"], state["occupancy"].shape[0], state["occupancy"])
+    return field, occupancy, state["extra"]

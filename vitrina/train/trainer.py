@@ -1,0 +1,163 @@
+"""The optimisation loop for the static grid field.
+
+Per step: a batch of random training rays is rendered by the fused kernel (occupancy-skipped samples,
+early termination), the appearance loss is back-propagated through it, total variation is added to
+the gradient directly, and Adam updates the grid. The grid grows coarse to fine on a schedule of the
+wall-clock budget, and the occupancy grid is re-derived from the density grid every few steps.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vitrina.datasets import Scene
+from vitrina.fields.background import EnvironmentMap
+from vitrina.fields.grid import GridField, GridFieldConfig
+from vitrina.fields.regularizers import add_tv_grad
+from vitrina.render import OccupancyGrid
+from vitrina.render.fused import render_rays_fused
+from vitrina.train.rays import build_ray_bank, image_rays
+
+
+@dataclass
+class TrainConfig:
+    budget_minutes: float = 10.0  # wall-clock training time (data loading not included)
+    max_steps: int = 100_000  # the other budget; schedules run on whichever is used up first
+    rays_per_step: int = 4096
+    # (fraction of the budget, grid resolution): coarse-to-fine growth
+    resolution_schedule: tuple = ((0.0, 64), (0.15, 96), (0.35, 128), (0.55, 160))
+    field: GridFieldConfig = field(default_factory=GridFieldConfig)
+    lr: float = 0.1
+    lr_final: float = 0.01  # exponential decay from lr to lr_final over the budget
+    tv_density: float = 1e-4
+    tv_colour: float = 1e-3
+    tv_voxels: int = 20_000
+    step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
+    occupancy_resolution: int = 64
+    occupancy_every: int = 100  # steps between occupancy updates
+    occupancy_warmup: int = 300  # first update: density needs time to grow where the images need it
+    occupancy_alpha: float = 1e-3  # a cell whose largest per-step alpha is below this is empty
+    early_stop: float = 1e-3  # transmittance below which a ray stops
+    log_every: int = 100
+    # "constant": the scene's background colour (RGBA datasets); "envmap": a learned environment map
+    # (real captures); "auto": constant for Blender / D-NeRF style data, envmap otherwise
+    background: str = "auto"
+    envmap_height: int = 64
+    # the field's box is the scene box scaled about its centre: real captures have a stand and a table
+    # reaching out of the product box, which an environment map at infinity cannot explain
+    # (None: 1.0 with a constant background, 1.5 with an environment map; measured on synth: +1.6 dB)
+    box_scale: float | None = None
+    seed: int = 0
+
+
+class Trainer:
+    def __init__(self, scene: Scene, config: TrainConfig, train_frames=None, log=print):
+        self.scene, self.config, self.log = scene, config, log
+        self.train_frames = np.asarray(train_frames if train_frames is not None else scene.splits["train"])
+        self.generator = torch.Generator().manual_seed(config.seed)
+        torch.manual_seed(config.seed)
+        kind = config.background
+        if kind == "auto":
+            kind = "constant" if scene.format in ("blender", "dnerf", "dnerf-npz") else "envmap"
+        self.envmap = EnvironmentMap(config.envmap_height) if kind == "envmap" else None
+        scale = config.box_scale if config.box_scale is not None else (1.5 if self.envmap else 1.0)
+        box = torch.as_tensor(scene.scene_box, dtype=torch.float32)
+        centre, half = box.mean(0), 0.5 * (box[1] - box[0]) * scale
+        self.box = torch.stack([centre - half, centre + half])
+        self.background = torch.as_tensor(scene.background, dtype=torch.float32)
+        self.rays = build_ray_bank(scene, self.train_frames)
+        first_res = config.resolution_schedule[0][1]
+        self.field = GridField(config.field, self.box, resolution=first_res)
+        self.occupancy = OccupancyGrid(self.box, config.occupancy_resolution)
+        self.optimizer = self._make_optimizer()
+        self.step = 0
+        self.history: list[dict] = []
+
+    def _make_optimizer(self):
+        params = list(self.field.parameters()) + (list(self.envmap.parameters()) if self.envmap else [])
+        return torch.optim.Adam(params, lr=self.config.lr, betas=(0.9, 0.99), fused=True)
+
+    def background_for(self, dirs: torch.Tensor) -> torch.Tensor:
+        """``(3,)`` constant or ``(N, 3)`` per ray from the environment map."""
+        return self.envmap(dirs) if self.envmap is not None else self.background
+
+    @property
+    def sample_step(self) -> float:
+        return self.field.voxel_size * self.config.step_ratio
+
+    @torch.no_grad()
+    def update_occupancy(self) -> None:
+        """Occupied cells: the largest per-step alpha of the density grid inside them (dilated by one
+        cell so that surfaces growing across a cell border are not cut off)."""
+        g = self.occupancy.resolution
+        alpha = 1.0 - torch.exp(-self.field.dense_density() * self.sample_step)
+        pooled = F.adaptive_max_pool3d(alpha[None, None], g)
+        occupied = F.max_pool3d((pooled > self.config.occupancy_alpha).float(), 3, 1, 1)[0, 0] > 0
+        self.occupancy = OccupancyGrid(self.box, g, occupied)
+
+    def fit(self) -> dict:
+        cfg = self.config
+        budget = cfg.budget_minutes * 60.0
+        stage = 1
+        start = time.perf_counter()
+        while True:
+            elapsed = time.perf_counter() - start
+            # schedules follow whichever budget, time or steps, runs out first
+            progress = max(elapsed / budget, self.step / cfg.max_steps)
+            if progress >= 1.0:
+                break
+            while stage < len(cfg.resolution_schedule) and progress >= cfg.resolution_schedule[stage][0]:
+                self.field.upsample(cfg.resolution_schedule[stage][1])
+                self.optimizer = self._make_optimizer()
+                stage += 1
+            lr = cfg.lr * (cfg.lr_final / cfg.lr) ** progress
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            origins, dirs, target = self.rays.batch(cfg.rays_per_step, self.generator)
+            out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
+                                    self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
+            loss = F.mse_loss(out["rgb"], target)
+            self.optimizer.zero_grad(set_to_none=False)
+            loss.backward()
+            r = self.field.resolution
+            tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, cfg.tv_density, self.generator)
+            tv += add_tv_grad(self.field.colour, r, cfg.tv_voxels, cfg.tv_colour, self.generator)
+            self.optimizer.step()
+            self.step += 1
+            if self.step >= cfg.occupancy_warmup and self.step % cfg.occupancy_every == 0:
+                self.update_occupancy()
+            if self.step % cfg.log_every == 0:
+                record = {"step": self.step, "time": round(time.perf_counter() - start, 2),
+                          "loss": loss.item(), "tv": tv, "psnr": -10 * math.log10(max(loss.item(), 1e-10)),
+                          "resolution": r, "samples_per_ray": out["samples_per_ray"],
+                          "occupied": self.occupancy.fraction, "lr": lr}
+                self.history.append(record)
+                self.log(record)
+        self.update_occupancy()
+        return {"steps": self.step, "seconds": time.perf_counter() - start}
+
+    @torch.no_grad()
+    def render_frame(self, i: int, chunk: int = 65536) -> np.ndarray:
+        """Frame i of the scene rendered at its resolution, ``(H, W, 3)`` float32."""
+        origins, dirs, _ = image_rays(self.scene, i)
+        parts = [render_rays_fused(self.field, origins[a:a + chunk], dirs[a:a + chunk], self.sample_step,
+                                   self.occupancy, self.background_for(dirs[a:a + chunk]),
+                                   early_stop=self.config.early_stop)["rgb"]
+                 for a in range(0, len(origins), chunk)]
+        h, w = int(self.scene.cameras.height[i]), int(self.scene.cameras.width[i])
+        return torch.cat(parts).clamp(0, 1).view(h, w, 3).numpy()
+
+
+def train(scene: Scene, config: TrainConfig, train_frames=None, log=print) -> Trainer:
+    trainer = Trainer(scene, config, train_frames, log)
+    trainer.fit()
+    return trainer
+
+
+def config_dict(config: TrainConfig) -> dict:
+    return asdict(config)
