@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from vitrina.datasets import Scene
+from vitrina.render.views import camera_rays
 
 
 @dataclass
@@ -24,18 +25,10 @@ class RayBank:
         return self.origins[idx], self.dirs[idx], self.rgb[idx]
 
 
-def image_rays(scene: Scene, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Rays of every pixel centre of frame i: ``origins, unit dirs (H*W, 3)``, ``z_scale (H*W,)``."""
-    o, d = scene.cameras.image_rays(i)
-    norm = np.linalg.norm(d, axis=-1, keepdims=True)
-    as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.reshape(-1, a.shape[-1]), dtype=np.float32))  # noqa: E731
-    return as_t(o), as_t(d / norm), as_t(1.0 / norm)[:, 0]
-
-
 def build_ray_bank(scene: Scene, frames) -> RayBank:
     parts = []
     for i in frames:
-        o, d, z = image_rays(scene, int(i))
+        o, d, z = camera_rays(scene.cameras, int(i))
         rgb = torch.from_numpy(np.ascontiguousarray(scene.load_image(int(i)).reshape(-1, 3), dtype=np.float32))
         parts.append((o, d, rgb, z))
     return RayBank(*(torch.cat(p) for p in zip(*parts)))

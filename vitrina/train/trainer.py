@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -21,7 +21,8 @@ from vitrina.fields.grid import GridField, GridFieldConfig
 from vitrina.fields.regularizers import add_tv_grad
 from vitrina.render import OccupancyGrid
 from vitrina.render.fused import render_rays_fused
-from vitrina.train.rays import build_ray_bank, image_rays
+from vitrina.render.views import render_image
+from vitrina.train.rays import build_ray_bank
 
 
 @dataclass
@@ -76,6 +77,8 @@ class Trainer:
         self.occupancy = OccupancyGrid(self.box, config.occupancy_resolution)
         self.optimizer = self._make_optimizer()
         self.step = 0
+        self.elapsed = 0.0  # training seconds so far (survives a resume)
+        self.stage = 1  # index of the next resolution_schedule entry
         self.history: list[dict] = []
 
     def _make_optimizer(self):
@@ -100,64 +103,91 @@ class Trainer:
         occupied = F.max_pool3d((pooled > self.config.occupancy_alpha).float(), 3, 1, 1)[0, 0] > 0
         self.occupancy = OccupancyGrid(self.box, g, occupied)
 
-    def fit(self) -> dict:
+    def fit(self, on_log=None, on_checkpoint=None, checkpoint_every: int = 0) -> dict:
+        """Train until the time or step budget is used up.
+
+        ``on_log(record)`` gets every log record; ``on_checkpoint(trainer)`` is called every
+        ``checkpoint_every`` steps and, if the run is interrupted (Ctrl-C), once more before the
+        ``KeyboardInterrupt`` propagates, so no more than a few seconds of work are ever lost.
+        """
         cfg = self.config
         budget = cfg.budget_minutes * 60.0
-        stage = 1
-        start = time.perf_counter()
-        while True:
-            elapsed = time.perf_counter() - start
-            # schedules follow whichever budget, time or steps, runs out first
-            progress = max(elapsed / budget, self.step / cfg.max_steps)
-            if progress >= 1.0:
-                break
-            while stage < len(cfg.resolution_schedule) and progress >= cfg.resolution_schedule[stage][0]:
-                self.field.upsample(cfg.resolution_schedule[stage][1])
-                self.optimizer = self._make_optimizer()
-                stage += 1
-            lr = cfg.lr * (cfg.lr_final / cfg.lr) ** progress
-            for group in self.optimizer.param_groups:
-                group["lr"] = lr
-            origins, dirs, target = self.rays.batch(cfg.rays_per_step, self.generator)
-            out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
-                                    self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
-            loss = F.mse_loss(out["rgb"], target)
-            self.optimizer.zero_grad(set_to_none=False)
-            loss.backward()
-            r = self.field.resolution
-            tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, cfg.tv_density, self.generator)
-            tv += add_tv_grad(self.field.colour, r, cfg.tv_voxels, cfg.tv_colour, self.generator)
-            self.optimizer.step()
-            self.step += 1
-            if self.step >= cfg.occupancy_warmup and self.step % cfg.occupancy_every == 0:
-                self.update_occupancy()
-            if self.step % cfg.log_every == 0:
-                record = {"step": self.step, "time": round(time.perf_counter() - start, 2),
-                          "loss": loss.item(), "tv": tv, "psnr": -10 * math.log10(max(loss.item(), 1e-10)),
-                          "resolution": r, "samples_per_ray": out["samples_per_ray"],
-                          "occupied": self.occupancy.fraction, "lr": lr}
-                self.history.append(record)
-                self.log(record)
+        start = time.perf_counter() - self.elapsed
+        try:
+            while True:
+                self.elapsed = time.perf_counter() - start
+                # schedules follow whichever budget, time or steps, runs out first
+                progress = max(self.elapsed / budget, self.step / cfg.max_steps)
+                if progress >= 1.0:
+                    break
+                while self.stage < len(cfg.resolution_schedule) and progress >= cfg.resolution_schedule[self.stage][0]:
+                    self.field.upsample(cfg.resolution_schedule[self.stage][1])
+                    self.optimizer = self._make_optimizer()
+                    self.stage += 1
+                record = self._train_step(cfg.lr * (cfg.lr_final / cfg.lr) ** progress)
+                if self.step % cfg.log_every == 0:
+                    record |= {"step": self.step, "time": round(time.perf_counter() - start, 2), "progress": progress}
+                    self.history.append(record)
+                    self.log(record)
+                    if on_log:
+                        on_log(record)
+                if on_checkpoint and checkpoint_every and self.step % checkpoint_every == 0:
+                    on_checkpoint(self)
+        except KeyboardInterrupt:
+            self.elapsed = time.perf_counter() - start
+            if on_checkpoint:
+                on_checkpoint(self)
+            raise
         self.update_occupancy()
-        return {"steps": self.step, "seconds": time.perf_counter() - start}
+        if on_checkpoint:
+            on_checkpoint(self)
+        return {"steps": self.step, "seconds": self.elapsed}
 
-    @torch.no_grad()
-    def render_frame(self, i: int, chunk: int = 65536) -> np.ndarray:
+    def _train_step(self, lr: float) -> dict:
+        cfg = self.config
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        origins, dirs, target = self.rays.batch(cfg.rays_per_step, self.generator)
+        out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
+                                self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
+        loss = F.mse_loss(out["rgb"], target)
+        self.optimizer.zero_grad(set_to_none=False)
+        loss.backward()
+        r = self.field.resolution
+        tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, cfg.tv_density, self.generator)
+        tv += add_tv_grad(self.field.colour, r, cfg.tv_voxels, cfg.tv_colour, self.generator)
+        self.optimizer.step()
+        self.step += 1
+        if self.step >= cfg.occupancy_warmup and self.step % cfg.occupancy_every == 0:
+            self.update_occupancy()
+        return {"loss": loss.item(), "tv": tv, "psnr": -10 * math.log10(max(loss.item(), 1e-10)), "resolution": r,
+                "samples_per_ray": out["samples_per_ray"], "occupied": self.occupancy.fraction, "lr": lr}
+
+    def state_dict(self) -> dict:
+        """Everything but the field itself that a resumed run needs."""
+        return {"step": self.step, "elapsed": self.elapsed, "stage": self.stage,
+                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
+                "envmap": None if self.envmap is None else self.envmap.state_dict()}
+
+    def load_state(self, field: GridField, occupancy: OccupancyGrid | None, state: dict) -> None:
+        self.field = field
+        if occupancy is not None:
+            self.occupancy = occupancy
+        if self.envmap is not None and state.get("envmap") is not None:
+            self.envmap.load_state_dict(state["envmap"])
+        self.optimizer = self._make_optimizer()
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step, self.elapsed, self.stage = state["step"], state["elapsed"], state["stage"]
+        self.generator.set_state(state["generator"])
+
+    def render_frame(self, i: int) -> np.ndarray:
         """Frame i of the scene rendered at its resolution, ``(H, W, 3)`` float32."""
-        origins, dirs, _ = image_rays(self.scene, i)
-        parts = [render_rays_fused(self.field, origins[a:a + chunk], dirs[a:a + chunk], self.sample_step,
-                                   self.occupancy, self.background_for(dirs[a:a + chunk]),
-                                   early_stop=self.config.early_stop)["rgb"]
-                 for a in range(0, len(origins), chunk)]
-        h, w = int(self.scene.cameras.height[i]), int(self.scene.cameras.width[i])
-        return torch.cat(parts).clamp(0, 1).view(h, w, 3).numpy()
+        return render_image(self.field, self.scene.cameras, i, self.sample_step, self.occupancy,
+                            self.envmap if self.envmap is not None else self.background,
+                            self.config.early_stop)["rgb"]
 
 
 def train(scene: Scene, config: TrainConfig, train_frames=None, log=print) -> Trainer:
     trainer = Trainer(scene, config, train_frames, log)
     trainer.fit()
     return trainer
-
-
-def config_dict(config: TrainConfig) -> dict:
-    return asdict(config)

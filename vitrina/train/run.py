@@ -1,0 +1,208 @@
+"""A training run on disk (DESIGN.md, Formats: ``run/``):
+
+- ``config.json``: the data, the views and every training setting, so a run can be repeated;
+- ``metrics.jsonl``: one JSON line per logged step (step, time, loss, PSNR, ...);
+- ``checkpoints/field.pt`` (the field, its occupancy and environment map: what ``bake`` and ``eval``
+  read) and ``checkpoints/trainer.pt`` (optimizer and schedule state, for ``--resume``);
+- ``renders/<frame stem>.png`` and ``renders/metrics.json`` for the held-out views.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from vitrina.datasets import Scene, load
+from vitrina.errors import VitrinaError
+from vitrina.evaluate import lpips_available, psnr, ssim
+from vitrina.fields.background import EnvironmentMap
+from vitrina.fields.grid import GridFieldConfig
+from vitrina.render.views import render_image
+from vitrina.train.checkpoint import load_field, save_field
+from vitrina.train.trainer import TrainConfig, Trainer
+
+
+def parse_views(spec: str | None, n: int) -> np.ndarray | None:
+    """``"a:b:c"`` (a Python slice) or ``"3,7,12"`` -> indices into a list of ``n`` frames; None -> None."""
+    if spec is None or spec == "":
+        return None
+    try:
+        if ":" in spec:
+            parts = [int(p) if p.strip() else None for p in spec.split(":")]
+            if len(parts) > 3:
+                raise ValueError
+            picked = np.arange(n)[slice(*parts)]
+        else:
+            picked = np.array([int(p) for p in spec.split(",")])
+    except ValueError:
+        raise VitrinaError(f"bad view spec '{spec}': use a slice like 0:100:5 or a list like 0,5,10") from None
+    if len(picked) == 0 or picked.min() < -n or picked.max() >= n:
+        raise VitrinaError(f"view spec '{spec}' selects no frames or frames beyond the {n} of the train split")
+    return np.unique(picked % n)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = set(d) - known
+    if unknown:
+        raise VitrinaError(f"unknown training settings: {', '.join(sorted(unknown))}")
+    d = dict(d)
+    if "field" in d:
+        d["field"] = GridFieldConfig(**d["field"])
+    if "resolution_schedule" in d:
+        d["resolution_schedule"] = tuple(tuple(x) for x in d["resolution_schedule"])
+    return TrainConfig(**d)
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def choose_views(scene: Scene, train_views: str | None, holdout_views: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices (into the scene) to train on and to render at the end.
+
+    Both specs index the train split. Without a holdout spec the scene's test split is held out
+    (when it has one); held-out frames are never trained on.
+    """
+    train_split = scene.splits["train"]
+    picked = parse_views(train_views, len(train_split))
+    held = parse_views(holdout_views, len(train_split))
+    train = train_split if picked is None else train_split[picked]
+    if held is not None:
+        holdout = train_split[held]
+        train = np.setdiff1d(train, holdout)
+    else:
+        holdout = scene.splits.get("test", np.zeros(0, np.int64))
+    if len(train) == 0:
+        raise VitrinaError("no training views left after the holdout; choose fewer held-out views")
+    return train, holdout
+
+
+def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | None = None,
+              holdout_views: str | None = None, resume: bool = False, overwrite: bool = False,
+              checkpoint_every: int = 500, max_renders: int = 8, log=print) -> dict:
+    """Train on the dataset at ``data`` into the run folder ``out``; returns the run summary."""
+    out = Path(out)
+    if resume:
+        if not (out / "config.json").exists():
+            raise VitrinaError(f"nothing to resume in {out}: no config.json")
+        saved = json.loads((out / "config.json").read_text())
+        data, config = Path(saved["data"]), config_from_dict(saved["train"])
+        train_views, holdout_views = saved["train_views_spec"], saved["holdout_views_spec"]
+    elif out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise VitrinaError(f"{out} exists; resume it with --resume, or pass --overwrite to start again")
+        shutil.rmtree(out)
+    scene = load(data)
+    train, holdout = choose_views(scene, train_views, holdout_views)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "checkpoints").mkdir(exist_ok=True)
+    if not resume:
+        _write_json(out / "config.json", {
+            "data": str(Path(data).resolve()), "format": scene.format, "train_views_spec": train_views,
+            "holdout_views_spec": holdout_views, "train_frames": train.tolist(), "holdout_frames": holdout.tolist(),
+            "train": asdict(config)})
+    log(f"{scene.format} scene: {len(train)} training views, {len(holdout)} held out; "
+        f"budget {config.budget_minutes:g} min / {config.max_steps} steps")
+    trainer = Trainer(scene, config, train, log=lambda record: None)
+    if resume and (out / "checkpoints" / "trainer.pt").exists():
+        field, occupancy, _ = load_field(out)
+        trainer.load_state(field, occupancy, torch.load(out / "checkpoints" / "trainer.pt", weights_only=False))
+        log(f"resumed at step {trainer.step} ({trainer.elapsed:.0f} s trained)")
+    metrics = open(out / "metrics.jsonl", "a")
+
+    def on_log(record):
+        metrics.write(json.dumps(record) + "\n")
+        metrics.flush()
+        log(record)
+
+    def on_checkpoint(t: Trainer):
+        save_checkpoint(out, t)
+
+    try:
+        trainer.fit(on_log=on_log, on_checkpoint=on_checkpoint, checkpoint_every=checkpoint_every)
+    except KeyboardInterrupt:
+        metrics.close()
+        raise VitrinaError(f"interrupted at step {trainer.step}; checkpoint saved, continue with: "
+                           f"vitrina train {data} -o {out} --resume") from None
+    metrics.close()
+    summary = {"steps": trainer.step, "seconds": round(trainer.elapsed, 1)}
+    if len(holdout):
+        summary |= evaluate_frames(trainer_renderer(trainer), scene, holdout[:max_renders], out / "renders")
+    _write_json(out / "summary.json", summary)
+    return summary
+
+
+def save_checkpoint(out: Path, trainer: Trainer) -> None:
+    envmap = None if trainer.envmap is None else trainer.envmap.logits.detach().clone()
+    save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
+               {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
+                "step_ratio": trainer.config.step_ratio, "early_stop": trainer.config.early_stop})
+    tmp = out / "checkpoints" / f".trainer.pt.tmp-{os.getpid()}"
+    torch.save(trainer.state_dict(), tmp)
+    os.replace(tmp, out / "checkpoints" / "trainer.pt")
+
+
+def trainer_renderer(trainer: Trainer):
+    return lambda cameras, i: render_image(trainer.field, cameras, i, trainer.sample_step, trainer.occupancy,
+                                           trainer.envmap if trainer.envmap is not None else trainer.background,
+                                           trainer.config.early_stop)["rgb"]
+
+
+def run_renderer(run: Path):
+    """A function ``(cameras, i) -> rgb (H, W, 3)`` rendering the field saved in a run folder."""
+    field, occupancy, extra = load_field(run)
+    background = extra["background"]
+    if extra.get("envmap") is not None:
+        envmap = EnvironmentMap(extra["envmap"].shape[2])
+        with torch.no_grad():
+            envmap.logits.copy_(extra["envmap"])
+        background = envmap
+    step = field.voxel_size * extra.get("step_ratio", 0.5)
+    return lambda cameras, i: render_image(field, cameras, i, step, occupancy, background,
+                                           extra.get("early_stop", 1e-3))["rgb"]
+
+
+def evaluate_frames(render, scene: Scene, frames, out_dir: Path) -> dict:
+    """Render ``frames`` of ``scene`` to ``out_dir/<frame stem>.png`` and write ``metrics.json``
+    (PSNR and SSIM per frame and their means; LPIPS marked unavailable when it cannot load)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = scene.frame_names()
+    per_frame = {}
+    for i in frames:
+        i = int(i)
+        image, reference = render(scene.cameras, i), scene.load_image(i)
+        Image.fromarray(np.round(image * 255).astype(np.uint8)).save(out_dir / f"{names[i]}.png")
+        per_frame[names[i]] = {"psnr": round(psnr(image, reference), 4), "ssim": round(ssim(image, reference), 5)}
+    result = {
+        "frames": per_frame,
+        "psnr": round(float(np.mean([m["psnr"] for m in per_frame.values()])), 4) if per_frame else None,
+        "ssim": round(float(np.mean([m["ssim"] for m in per_frame.values()])), 5) if per_frame else None,
+        "lpips": "unavailable: the lpips package needs torchvision, which cannot be installed here"
+        if not lpips_available() else "not computed",
+    }
+    _write_json(out_dir / "metrics.json", result)
+    return {"psnr": result["psnr"], "ssim": result["ssim"]}
+
+
+def eval_run(run: Path, data: Path | None, split: str, every: int, out: Path) -> dict:
+    """``vitrina eval``: render every ``every``-th frame of ``split`` of ``data`` (default: the run's data)."""
+    run = Path(run)
+    if data is None:
+        if not (run / "config.json").exists():
+            raise VitrinaError(f"{run} has no config.json; pass --data")
+        data = Path(json.loads((run / "config.json").read_text())["data"])
+    scene = load(data)
+    if split not in scene.splits:
+        raise VitrinaError(f"no split '{split}' in {data}; it has: {', '.join(scene.splits)}")
+    frames = scene.splits[split][::max(every, 1)]
+    return evaluate_frames(run_renderer(run), scene, frames, out)
