@@ -53,6 +53,11 @@ class TrainConfig:
     # reaching out of the product box, which an environment map at infinity cannot explain
     # (None: 1.0 with a constant background, 1.5 with an environment map; measured on synth: +1.6 dB)
     box_scale: float | None = None
+    # geometric initialisation from the scene's sparse points: cells within `init_radius` cells of a
+    # point start occupied and denser, the rest start empty (off when the scene has no points)
+    init_from_points: bool = True
+    init_radius: int = 2
+    init_density: float = 2.0  # raw density added around the points (softplus(2 - 4) ~ 0.13 / unit)
     seed: int = 0
 
 
@@ -75,11 +80,35 @@ class Trainer:
         first_res = config.resolution_schedule[0][1]
         self.field = GridField(config.field, self.box, resolution=first_res)
         self.occupancy = OccupancyGrid(self.box, config.occupancy_resolution)
+        self.initialised_from_points = False
+        if config.init_from_points and scene.points is not None and len(scene.points):
+            self.initialised_from_points = self.init_from_points(scene.points)
         self.optimizer = self._make_optimizer()
         self.step = 0
         self.elapsed = 0.0  # training seconds so far (survives a resume)
         self.stage = 1  # index of the next resolution_schedule entry
         self.history: list[dict] = []
+
+    @torch.no_grad()
+    def init_from_points(self, points) -> bool:
+        """Start occupied (and denser) only near the sparse points inside the box. Returns False, and
+        changes nothing, when fewer than 50 points fall inside it."""
+        pts = torch.as_tensor(points, dtype=torch.float32)
+        rel = (pts - self.box[0]) / (self.box[1] - self.box[0])
+        rel = rel[((rel >= 0) & (rel < 1)).all(-1)]
+        if len(rel) < 50:
+            return False
+        g, r = self.occupancy.resolution, self.field.resolution
+        near = torch.zeros(g, g, g)
+        idx = (rel * g).long()
+        near[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
+        k = 2 * self.config.init_radius + 1
+        near = F.max_pool3d(near[None, None], k, 1, self.config.init_radius)[0, 0]
+        self.occupancy = OccupancyGrid(self.box, g, near > 0)
+        # the same neighbourhood at field resolution raises the initial density there
+        vertex = F.interpolate(near[None, None], size=(r, r, r), mode="trilinear", align_corners=True)[0, 0]
+        self.field.density += self.config.init_density * vertex.reshape(-1, 1)
+        return True
 
     def _make_optimizer(self):
         params = list(self.field.parameters()) + (list(self.envmap.parameters()) if self.envmap else [])
