@@ -47,3 +47,20 @@ def test_checkpoint_round_trip_is_exact(tmp_path):
     assert extra == {"step": 7} and loaded.config == field.config and loaded.resolution == 10
     assert torch.equal(loaded.density, field.density) and torch.equal(loaded.colour, field.colour)
     assert torch.equal(occ2.occupied, occ.occupied) and torch.equal(loaded.box, field.box)
+
+
+def test_resample_into_a_smaller_box_keeps_the_function():
+    field = GridField(GridFieldConfig(resolution=9), [[-1.0] * 3, [1.0] * 3])
+    with torch.no_grad():  # a trilinear function of position is reproduced exactly by any grid
+        x = torch.linspace(-1, 1, 9)
+        xyz = torch.stack(torch.meshgrid(x, x, x, indexing="ij"), -1).view(-1, 3)
+        field.density.copy_((xyz @ torch.tensor([[0.5], [-1.0], [2.0]])) + 1.0)
+        field.colour.copy_(xyz * torch.tensor([1.0, 2.0, -1.5]))
+    inner = torch.tensor([[-0.3, -0.5, 0.0], [0.6, 0.2, 0.9]])
+    pts = inner[0] + torch.rand(400, 3) * (inner[1] - inner[0])
+    before = field.query(pts)
+    field.resample(inner, 17)
+    after = field.query(pts)
+    assert field.resolution == 17 and torch.equal(field.box, inner)
+    torch.testing.assert_close(before[0], after[0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(before[1], after[1], atol=1e-5, rtol=1e-5)

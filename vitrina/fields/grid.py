@@ -122,6 +122,19 @@ class GridField(torch.nn.Module):
             setattr(self, name, torch.nn.Parameter(vol[0].permute(1, 2, 3, 0).reshape(-1, vol.shape[1]).contiguous()))
         self.resolution = resolution
 
+    @torch.no_grad()
+    def resample(self, box, resolution: int) -> None:
+        """Move the grid to ``box: (2, 3)`` (inside the current one) at ``resolution`` voxels per axis:
+        the same function, sampled where the scene actually is."""
+        box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
+        ticks = torch.linspace(0, 1, resolution)
+        unit = torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3)
+        points01 = self.normalize(box[0] + unit * (box[1] - box[0]))
+        self.density = torch.nn.Parameter(trilinear(self.density, self.resolution, points01).contiguous())
+        self.colour = torch.nn.Parameter(trilinear(self.colour, self.resolution, points01).contiguous())
+        self.box.copy_(box)
+        self.resolution = resolution
+
     def dense_density(self) -> torch.Tensor:
         """Density at every grid vertex, ``(R, R, R)``."""
         r = self.resolution

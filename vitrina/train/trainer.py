@@ -58,6 +58,8 @@ class TrainConfig:
     init_from_points: bool = True
     init_radius: int = 2
     init_density: float = 2.0  # raw density added around the points (softplus(2 - 4) ~ 0.13 / unit)
+    shrink_box: bool = True  # at each growth stage, fit the box to the occupied cells
+    shrink_margin: int = 2  # cells of margin around them
     seed: int = 0
 
 
@@ -88,6 +90,7 @@ class Trainer:
         self.elapsed = 0.0  # training seconds so far (survives a resume)
         self.stage = 1  # index of the next resolution_schedule entry
         self.history: list[dict] = []
+        self.initial_loss: float | None = None
 
     @torch.no_grad()
     def init_from_points(self, points) -> bool:
@@ -109,6 +112,26 @@ class Trainer:
         vertex = F.interpolate(near[None, None], size=(r, r, r), mode="trilinear", align_corners=True)[0, 0]
         self.field.density += self.config.init_density * vertex.reshape(-1, 1)
         return True
+
+    @torch.no_grad()
+    def grow(self, resolution: int) -> None:
+        """Next coarse-to-fine stage: shrink the box to the occupied cells (plus a margin of
+        ``shrink_margin`` cells) once occupancy is known, and resample the grid finer inside it."""
+        box = self.field.box.clone()
+        if self.config.shrink_box and self.step >= self.config.occupancy_warmup and self.occupancy.occupied.any():
+            cells = self.occupancy.occupied.nonzero()
+            g, m = self.occupancy.resolution, self.config.shrink_margin
+            lo = (cells.min(0).values - m).clamp(min=0).float() / g
+            hi = (cells.max(0).values + 1 + m).clamp(max=g).float() / g
+            size = self.occupancy.box[1] - self.occupancy.box[0]
+            box = torch.stack([self.occupancy.box[0] + lo * size, self.occupancy.box[0] + hi * size])
+        self.field.resample(box, resolution)
+        self.box = self.field.box.clone()
+        old = self.occupancy
+        self.occupancy = OccupancyGrid(self.box, old.resolution)
+        centres = self.occupancy.cell_centers()
+        self.occupancy.occupied = old.lookup(centres).view(self.occupancy.occupied.shape)
+        self.optimizer = self._make_optimizer()
 
     def _make_optimizer(self):
         params = list(self.field.parameters()) + (list(self.envmap.parameters()) if self.envmap else [])
@@ -150,8 +173,7 @@ class Trainer:
                 if progress >= 1.0:
                     break
                 while self.stage < len(cfg.resolution_schedule) and progress >= cfg.resolution_schedule[self.stage][0]:
-                    self.field.upsample(cfg.resolution_schedule[self.stage][1])
-                    self.optimizer = self._make_optimizer()
+                    self.grow(cfg.resolution_schedule[self.stage][1])
                     self.stage += 1
                 record = self._train_step(cfg.lr * (cfg.lr_final / cfg.lr) ** progress)
                 if self.step % cfg.log_every == 0:
@@ -180,6 +202,8 @@ class Trainer:
         out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
                                 self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
         loss = F.mse_loss(out["rgb"], target)
+        if self.step == 0:
+            self.initial_loss = loss.item()  # the ablation's "loss at step 0", with or without init
         self.optimizer.zero_grad(set_to_none=False)
         loss.backward()
         r = self.field.resolution
