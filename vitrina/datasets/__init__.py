@@ -12,11 +12,12 @@ from vitrina.datasets.llff import read_llff
 from vitrina.datasets.neus import read_neus
 from vitrina.datasets.scene import BACKGROUND, PRODUCT, SEMANTIC_CLASSES, STAND, DatasetError, Scene
 from vitrina.datasets.transforms import read_blender, read_nerfstudio, write_scene
+from vitrina.datasets.views import select_views
 
 FORMATS = ("nerfstudio", "blender", "dnerf-npz", "llff", "neus", "colmap")
 
 __all__ = ["BACKGROUND", "FORMATS", "PRODUCT", "SEMANTIC_CLASSES", "STAND", "DatasetError", "Scene",
-           "detect_format", "load", "write_scene"]
+           "detect_format", "load", "select_views", "write_scene"]
 
 
 def detect_format(path: Path) -> str:

@@ -1,0 +1,195 @@
+"""The .vitrina format: exact byte round trip, layout rules, and a reader that refuses damaged files
+with one line (a fuzzer feeds it hundreds of mutated files: no crash, no hang)."""
+import json
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from vitrina.asset import ALIGN, MAGIC, Asset, QuantizedLevel, StaticObject, asset_bytes, parse_asset, read_asset, \
+    write_asset
+from vitrina.cameras import Cameras, look_at
+from vitrina.errors import VitrinaError
+from vitrina.player import PlayerScene, RenderConfig
+
+BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+
+def random_level(rng, k: int, resolution: int = 32, brick: int = 8, fill: float = 0.3) -> QuantizedLevel:
+    vs = 2.0 / resolution * 2 ** k
+    dims = (resolution >> k,) * 3
+    bricks = tuple(-(-d // brick) for d in dims)
+    used = rng.random(bricks) < fill
+    ind = np.full(bricks, -1, np.int32)
+    ind[used] = np.arange(used.sum())
+    n = int(used.sum())
+    rgb = rng.integers(0, 2 ** 16, (n, brick, brick, brick), dtype=np.uint16)
+    density = rng.integers(0, 256, (n, brick, brick, brick), dtype=np.uint8)
+    return QuantizedLevel(vs, BOX[0], dims, brick, ind, rgb, density, (5, 6, 5), (0.1, 0.0, 0.2), (0.9, 1.0, 0.8),
+                          0.8, 0.0, 40.0 + k)
+
+
+def random_asset(seed: int = 0) -> Asset:
+    rng = np.random.default_rng(seed)
+    levels = [random_level(rng, k) for k in range(3)]
+    static = StaticObject(levels, [(1.8, 2.2), (4.8, 5.2)])
+    return Asset(BOX, (1.0, 1.0, 1.0), static, {"fov_deg": 110.0}, {"note": "test"})
+
+
+def test_bytes_round_trip_is_exact(tmp_path):
+    asset = random_asset()
+    path = write_asset(tmp_path / "a.vitrina", asset)
+    back = read_asset(path)
+    assert path.read_bytes() == asset_bytes(back)  # read -> write gives the same bytes
+    assert back.box == BOX and back.background == (1.0, 1.0, 1.0) and back.bake == {"note": "test"}
+    assert back.static.lod_bands == [(1.8, 2.2), (4.8, 5.2)]
+    for a, b in zip(asset.static.levels, back.static.levels):
+        assert np.array_equal(a.indirection, b.indirection) and np.array_equal(a.rgb, b.rgb)
+        assert np.array_equal(a.density, b.density)
+        assert (a.voxel_size, a.dims, a.rgb_bits, a.rgb_min, a.density_max) == \
+               (b.voxel_size, b.dims, b.rgb_bits, b.rgb_min, b.density_max)
+    assert not list(tmp_path.glob(".*tmp*"))  # the temporary file was renamed away
+
+
+def test_layout_header_chunks_and_alignment():
+    data = asset_bytes(random_asset())
+    magic, version, total = struct.unpack_from("<4sII", data, 0)
+    assert (magic, version, total) == (MAGIC, 1, len(data))
+    json_len, kind = struct.unpack_from("<I4s", data, 12)
+    assert kind == b"JSON"
+    doc = json.loads(data[20:20 + json_len])
+    bin_len, kind = struct.unpack_from("<I4s", data, 20 + json_len)
+    bin_start = 28 + json_len
+    assert kind == b"BIN\x00" and bin_start % ALIGN == 0 and bin_start + bin_len == len(data)
+    level = doc["objects"][0]["levels"][0]
+    view = doc["views"][level["indirection"]]
+    assert view["offset"] % ALIGN == 0
+    ind = np.frombuffer(data, "<i4", count=view["length"] // 4, offset=bin_start + view["offset"])
+    assert np.array_equal(ind.reshape(level["bricks"]), random_asset().static.levels[0].indirection)
+
+
+def one_line_error(data: bytes) -> str:
+    with pytest.raises(VitrinaError) as info:
+        parse_asset(data, "x.vitrina")
+    message = str(info.value)
+    assert "\n" not in message and message.startswith("x.vitrina: ")
+    return message
+
+
+def test_reader_refuses_bad_magic_version_and_truncation(tmp_path):
+    data = asset_bytes(random_asset())
+    assert "magic" in one_line_error(b"GLTF" + data[4:])
+    newer = data[:4] + struct.pack("<I", 2) + data[8:]
+    assert "version 2" in one_line_error(newer)
+    assert "truncated" in one_line_error(data[:-100])
+    assert "magic" in one_line_error(b"")
+    with pytest.raises(VitrinaError, match="no asset at"):
+        read_asset(tmp_path / "missing.vitrina")
+
+
+def repack(doc: dict, data: bytes) -> bytes:
+    """A file with the JSON chunk replaced (lengths and alignment fixed), to reach the deeper checks."""
+    json_len = struct.unpack_from("<I", data, 12)[0]
+    binary = data[28 + json_len:]
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * ((-(28 + len(text))) % ALIGN)
+    return b"".join([struct.pack("<4sII", MAGIC, 1, 28 + len(text) + len(binary)),
+                     struct.pack("<I4s", len(text), b"JSON"), text, struct.pack("<I4s", len(binary), b"BIN\x00"),
+                     binary])
+
+
+def test_reader_checks_offsets_ranges_and_consistency():
+    data = asset_bytes(random_asset())
+    doc = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    level = doc["objects"][0]["levels"][0]
+    cases = [
+        (lambda d: d["views"][0].update(offset=8), "multiple of 16"),
+        (lambda d: d["views"][1].update(length=10 ** 9), "outside"),
+        (lambda d: level.update(brick_count=level["brick_count"] + 1), "bytes"),
+        (lambda d: level.update(dims=[32, 32, 5000]), "outside"),
+        (lambda d: level.update(voxel_size=1e-3), "does not cover"),
+        (lambda d: level.update(rgb_bits=[8, 8, 8]), "16 bits"),
+        (lambda d: level.update(density_min=50.0), "minimum exceeds"),
+        (lambda d: level.update(brick_size=6), "power of two"),
+        (lambda d: d["objects"][0].update(lod_bands=[[2.2, 1.8], [4.8, 5.2]]), "increasing"),
+        (lambda d: d["scene"].update(box=[[0, 0, 0], [0, 1, 1]]), "min < max"),
+        (lambda d: d["objects"][0].update(kind="dynamic"), "no static object"),
+    ]
+    for mutate, expected in cases:
+        mutated = json.loads(json.dumps(doc))
+        level = mutated["objects"][0]["levels"][0]
+        mutate(mutated)
+        assert expected in one_line_error(repack(mutated, data)), expected
+    nan = repack(doc, data).replace(b'"density_gamma":0.8', b'"density_gamma":NaN', 1)
+    assert "NaN" in one_line_error(nan)
+    # an indirection entry pointing past the pool: caught before the player could read out of bounds
+    bad = bytearray(data)
+    view = doc["views"][doc["objects"][0]["levels"][0]["indirection"]]
+    struct.pack_into("<i", bad, 28 + struct.unpack_from("<I", data, 12)[0] + view["offset"], 10 ** 6)
+    assert "points outside" in one_line_error(bytes(bad))
+
+
+def test_unknown_objects_are_skipped_not_refused():
+    data = asset_bytes(random_asset())
+    doc = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    doc["objects"].append({"name": "watch", "kind": "dynamic", "time_range": [0, 1]})
+    asset = parse_asset(repack(doc, data))
+    assert asset.skipped_objects == ["watch (dynamic)"]
+
+
+def test_fuzzed_files_never_crash_or_hang():
+    """300 mutations (byte flips, truncations, splices, JSON value edits): each file is refused with
+    one VitrinaError line, or it loads and the player renders it."""
+    rng = np.random.default_rng(7)
+    asset = random_asset()
+    asset.static.levels = asset.static.levels[:2]
+    asset.static.lod_bands = asset.static.lod_bands[:1]
+    data = asset_bytes(asset)
+    json_len = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + json_len])
+    camera = Cameras(look_at(np.array([2.5, 1.0, 1.5]), np.zeros(3))[None], 12.0, 12.0, 6.0, 6.0, 12, 12)
+    weird = [0, -1, 1, 2 ** 31, -2 ** 40, 1e308, -1e-308, 0.5, "8", None, [], {}, True, [1, 2, 3]]
+    outcomes = {"refused": 0, "rendered": 0}
+    start = time.perf_counter()
+    for trial in range(300):
+        kind = trial % 4
+        if kind == 0:  # flip a few bytes anywhere
+            buf = bytearray(data)
+            for pos in rng.integers(0, len(buf), rng.integers(1, 9)):
+                buf[pos] = rng.integers(0, 256)
+            mutated = bytes(buf)
+        elif kind == 1:  # truncate or extend
+            cut = int(rng.integers(0, len(data)))
+            mutated = data[:cut] if trial % 8 == 1 else data + bytes(int(rng.integers(1, 64)))
+        elif kind == 2:  # bytes inside the JSON chunk (structure, numbers, keys)
+            buf = bytearray(data)
+            for pos in rng.integers(20, 20 + json_len, rng.integers(1, 4)):
+                buf[pos] = int(rng.choice(list(b'0123456789-.e[]{}",:')))
+            mutated = bytes(buf)
+        else:  # one JSON value replaced by a weird one, lengths kept valid
+            mutated_doc = json.loads(json.dumps(doc))
+            node, path = mutated_doc, []
+            while isinstance(node, (dict, list)) and node:
+                key = (rng.choice(list(node)) if isinstance(node, dict) else int(rng.integers(0, len(node))))
+                path.append((node, key))
+                node = node[key]
+            parent, key = path[-1]
+            parent[key] = weird[int(rng.integers(0, len(weird)))]
+            mutated = repack(mutated_doc, data)
+        try:
+            loaded = parse_asset(mutated, "fuzz.vitrina")
+        except VitrinaError as exc:
+            assert "\n" not in str(exc)
+            outcomes["refused"] += 1
+            continue
+        try:
+            scene = PlayerScene.from_asset(loaded)
+        except VitrinaError:
+            outcomes["refused"] += 1
+            continue
+        out = scene.render(camera, 0, RenderConfig())
+        assert out["rgb"].shape == (12, 12, 3)
+        outcomes["rendered"] += 1
+    assert time.perf_counter() - start < 60, "the reader or player hangs on some input"
+    assert outcomes["refused"] > 100 and outcomes["rendered"] > 20, outcomes

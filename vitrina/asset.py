@@ -1,0 +1,373 @@
+"""The ``.vitrina`` asset: one binary file, glTF-GLB-like (``docs/asset-format.md`` is the byte-level spec).
+
+    header   "VTRN" | uint32 version | uint32 total length                     (12 bytes, little endian)
+    chunk 0  uint32 length | "JSON" | UTF-8 JSON, space-padded                 (BIN data starts 16-aligned)
+    chunk 1  uint32 length | "BIN\\0" | buffer views, each 16-aligned, zero-padded
+
+A static object is a list of LOD levels; each level is a sparse brick grid: an ``int32`` indirection
+grid over the level's bricks (-1: empty brick) and a pool of bricks, colour packed 5-6-5 (or any
+``rgb_bits``) into ``uint16`` with per-channel min/max, density in ``uint8`` after a gamma curve.
+The reader trusts nothing: magic, version, every length, offset, type and range is checked before
+an array is touched, and any failure is one :class:`~vitrina.errors.VitrinaError` line.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vitrina.errors import VitrinaError
+
+MAGIC = b"VTRN"
+VERSION = 1
+CHUNK_JSON = b"JSON"
+CHUNK_BIN = b"BIN\x00"
+ALIGN = 16  # every buffer view and the BIN data start on 16 bytes: typed-array views need no copy
+MAX_DIM = 4096  # voxels per axis of one level; bounds the work of a ray (and of a corrupt file)
+MAX_LEVELS = 8
+_HEADER = struct.Struct("<4sII")
+_CHUNK = struct.Struct("<I4s")
+IDENTITY = tuple(float(v) for v in np.eye(4).ravel())
+
+
+@dataclass
+class QuantizedLevel:
+    """One LOD level as stored. Voxel (i, j, k) of the level covers world
+    ``origin + [i, i+1) * voxel_size`` (likewise j, k); values sit at voxel centres.
+
+    ``indirection: (BX, BY, BZ)`` int32, brick id or -1; ``rgb: (N, B, B, B)`` uint16 packed
+    ``R << (g+b) | G << b | B``; ``density: (N, B, B, B)`` uint8 (see :mod:`vitrina.bake.quantize`).
+    Brick voxels are x-major (``[x, y, z]``), like the indirection grid.
+    """
+
+    voxel_size: float  # scene units
+    origin: tuple[float, float, float]  # world position of voxel corner (0, 0, 0)
+    dims: tuple[int, int, int]  # voxels per axis
+    brick_size: int
+    indirection: np.ndarray
+    rgb: np.ndarray
+    density: np.ndarray
+    rgb_bits: tuple[int, int, int] = (5, 6, 5)
+    rgb_min: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rgb_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    density_gamma: float = 0.8
+    density_min: float = 0.0  # per scene unit
+    density_max: float = 1.0
+
+    @property
+    def brick_count(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def bricks(self) -> tuple[int, int, int]:
+        return tuple(int(v) for v in self.indirection.shape)
+
+    @property
+    def nbytes(self) -> int:
+        return self.indirection.nbytes + self.rgb.nbytes + self.density.nbytes
+
+
+@dataclass
+class StaticObject:
+    """A baked static field: LOD levels fine to coarse (level k's voxels are 2^k times level 0's) and
+    the distance bands (scene units from the eye) where level k hands over to k+1."""
+
+    levels: list[QuantizedLevel]
+    lod_bands: list[tuple[float, float]]  # len(levels) - 1 pairs (start, end)
+    name: str = "scene"
+    transform: tuple[float, ...] = IDENTITY  # object -> world, 4x4 row-major
+
+
+@dataclass
+class Asset:
+    box: tuple[tuple[float, float, float], tuple[float, float, float]]  # scene box, world units
+    background: tuple[float, float, float]
+    static: StaticObject
+    lod: dict = field(default_factory=dict)  # how the bands were derived (eq. 6-9 constants)
+    bake: dict = field(default_factory=dict)  # the bake report (settings, statistics); informative only
+    skipped_objects: list[str] = field(default_factory=list)  # objects of kinds this reader does not know
+
+
+# ---- writing --------------------------------------------------------------------------------------------
+
+
+def _level_json(level: QuantizedLevel, views: list[bytes]) -> dict:
+    def view(arr: np.ndarray, dtype: str) -> int:
+        views.append(np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<")).tobytes())
+        return len(views) - 1
+
+    return {
+        "voxel_size": float(level.voxel_size), "origin": [float(v) for v in level.origin],
+        "dims": [int(v) for v in level.dims], "brick_size": int(level.brick_size),
+        "bricks": list(level.bricks), "brick_count": level.brick_count,
+        "indirection": view(level.indirection, "i4"), "rgb": view(level.rgb, "u2"),
+        "density": view(level.density, "u1"),
+        "rgb_bits": [int(b) for b in level.rgb_bits], "rgb_min": [float(v) for v in level.rgb_min],
+        "rgb_max": [float(v) for v in level.rgb_max], "density_gamma": float(level.density_gamma),
+        "density_min": float(level.density_min), "density_max": float(level.density_max),
+    }
+
+
+def _pad(n: int) -> int:
+    return (-n) % ALIGN
+
+
+def asset_bytes(asset: Asset) -> bytes:
+    """The file contents of ``asset`` (deterministic: the same asset always gives the same bytes)."""
+    from vitrina import __version__
+
+    blobs: list[bytes] = []
+    static = asset.static
+    obj = {"name": static.name, "kind": "static", "transform": [float(v) for v in static.transform],
+           "lod_bands": [[float(a), float(b)] for a, b in static.lod_bands],
+           "levels": [_level_json(level, blobs) for level in static.levels]}
+    views, offset = [], 0
+    for blob in blobs:
+        views.append({"offset": offset, "length": len(blob)})
+        offset += len(blob) + _pad(len(blob))
+    doc = {"asset": {"format": "vitrina", "version": VERSION, "generator": f"vitrina {__version__}"},
+           "scene": {"box": [[float(v) for v in corner] for corner in asset.box],
+                     "background": [float(v) for v in asset.background]},
+           "lod": asset.lod, "views": views, "objects": [obj], "bake": asset.bake}
+    text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    text += b" " * ((-(_HEADER.size + 2 * _CHUNK.size + len(text))) % ALIGN)
+    binary = b"".join(blob + b"\x00" * _pad(len(blob)) for blob in blobs)
+    total = _HEADER.size + 2 * _CHUNK.size + len(text) + len(binary)
+    if total >= 2 ** 32:
+        raise VitrinaError(f"the asset would be {total / 2 ** 30:.1f} GiB; the format holds 4 GiB at most: "
+                           "bake at a lower resolution or prune more")
+    return b"".join([_HEADER.pack(MAGIC, VERSION, total), _CHUNK.pack(len(text), CHUNK_JSON), text,
+                     _CHUNK.pack(len(binary), CHUNK_BIN), binary])
+
+
+def write_asset(path: Path, asset: Asset) -> Path:
+    """Write ``asset`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    data = asset_bytes(asset)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+# ---- reading --------------------------------------------------------------------------------------------
+
+
+class _Bad(Exception):
+    """Internal: a validation failure, turned into a VitrinaError naming the file."""
+
+
+def _reject_constant(name):
+    raise _Bad(f"JSON holds {name}, which the format does not allow")
+
+
+def _obj(value, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise _Bad(f"{where} must be a JSON object")
+    return value
+
+
+def _key(d: dict, key: str, where: str):
+    if key not in d:
+        raise _Bad(f"{where} lacks '{key}'")
+    return d[key]
+
+
+def _num(value, where: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _Bad(f"{where} must be a finite number")
+    if not lo <= value <= hi:
+        raise _Bad(f"{where} = {value} is outside [{lo}, {hi}]")
+    return float(value)
+
+
+def _int(value, where: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _Bad(f"{where} must be an integer")
+    if not lo <= value <= hi:
+        raise _Bad(f"{where} = {value} is outside [{lo}, {hi}]")
+    return value
+
+
+def _list(value, n: int, where: str) -> list:
+    if not isinstance(value, list) or len(value) != n:
+        raise _Bad(f"{where} must be a list of {n}")
+    return value
+
+
+def _vec(value, n: int, where: str, lo: float = -math.inf, hi: float = math.inf) -> tuple[float, ...]:
+    return tuple(_num(v, f"{where}[{i}]", lo, hi) for i, v in enumerate(_list(value, n, where)))
+
+
+def _ints(value, n: int, where: str, lo: int, hi: int) -> tuple[int, ...]:
+    return tuple(_int(v, f"{where}[{i}]", lo, hi) for i, v in enumerate(_list(value, n, where)))
+
+
+def _array(binary: memoryview, views: list, index, dtype: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    i = _int(index, where, 0, len(views) - 1)
+    view = views[i]
+    expected = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if view["length"] != expected:
+        raise _Bad(f"{where}: view {i} holds {view['length']} bytes, its shape {list(shape)} needs {expected}")
+    raw = binary[view["offset"]:view["offset"] + view["length"]]
+    return np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
+
+
+def _level(d, binary: memoryview, views: list, box: np.ndarray, where: str) -> QuantizedLevel:
+    d = _obj(d, where)
+    g = lambda key: _key(d, key, where)  # noqa: E731
+    extent = box[1] - box[0]
+    vs = _num(g("voxel_size"), f"{where}.voxel_size", 1e-12)
+    origin = _vec(g("origin"), 3, f"{where}.origin")
+    dims = _ints(g("dims"), 3, f"{where}.dims", 1, MAX_DIM)
+    b = _int(g("brick_size"), f"{where}.brick_size", 1, 64)
+    if b & (b - 1):
+        raise _Bad(f"{where}.brick_size {b} is not a power of two")
+    bricks = _ints(g("bricks"), 3, f"{where}.bricks", 1, MAX_DIM)
+    if bricks != tuple(-(-n // b) for n in dims):
+        raise _Bad(f"{where}.bricks {list(bricks)} does not match dims {list(dims)} / brick size {b}")
+    # the level must cover the scene box, and no more than a voxel beyond it (that bounds every ray's steps)
+    lo, hi = np.array(origin), np.array(origin) + np.array(dims) * vs
+    tol = 1e-4 * float(extent.max())
+    if np.any(lo > box[0] + tol) or np.any(hi < box[1] - tol) or np.any(hi - lo > extent + vs + tol):
+        raise _Bad(f"{where} (voxel size {vs:g}, dims {list(dims)}) does not cover the scene box")
+    n = _int(g("brick_count"), f"{where}.brick_count", 0, int(np.prod(bricks)))
+    bits = _ints(g("rgb_bits"), 3, f"{where}.rgb_bits", 1, 8)
+    if sum(bits) > 16:
+        raise _Bad(f"{where}.rgb_bits {list(bits)} do not fit 16 bits")
+    rgb_min, rgb_max = _vec(g("rgb_min"), 3, f"{where}.rgb_min"), _vec(g("rgb_max"), 3, f"{where}.rgb_max")
+    gamma = _num(g("density_gamma"), f"{where}.density_gamma", 0.05, 20.0)
+    dmin = _num(g("density_min"), f"{where}.density_min", 0.0, 1e30)
+    dmax = _num(g("density_max"), f"{where}.density_max", 0.0, 1e30)
+    if any(a > c for a, c in zip(rgb_min, rgb_max)) or dmin > dmax:
+        raise _Bad(f"{where}: a quantization minimum exceeds its maximum")
+    ind = _array(binary, views, g("indirection"), "i4", bricks, f"{where}.indirection")
+    if ind.size and (ind.min() < -1 or ind.max() >= n):
+        raise _Bad(f"{where}.indirection points outside the {n} bricks of the pool")
+    rgb = _array(binary, views, g("rgb"), "u2", (n, b, b, b), f"{where}.rgb")
+    density = _array(binary, views, g("density"), "u1", (n, b, b, b), f"{where}.density")
+    return QuantizedLevel(vs, origin, dims, b, ind, rgb, density, bits, rgb_min, rgb_max, gamma, dmin, dmax)
+
+
+def _static(d, binary: memoryview, views: list, box: np.ndarray, where: str) -> StaticObject:
+    name = _key(d, "name", where)
+    if not isinstance(name, str):
+        raise _Bad(f"{where}.name must be a string")
+    transform = _vec(_key(d, "transform", where), 16, f"{where}.transform")
+    levels_json = _key(d, "levels", where)
+    if not isinstance(levels_json, list) or not 1 <= len(levels_json) <= MAX_LEVELS:
+        raise _Bad(f"{where}.levels must be a list of 1 to {MAX_LEVELS} levels")
+    levels = [_level(lv, binary, views, box, f"{where}.levels[{k}]") for k, lv in enumerate(levels_json)]
+    for k, level in enumerate(levels):
+        if not math.isclose(level.voxel_size, levels[0].voxel_size * 2 ** k, rel_tol=1e-5):
+            raise _Bad(f"{where}.levels[{k}].voxel_size must be 2^{k} times level 0's")
+    bands_json = _list(_key(d, "lod_bands", where), len(levels) - 1, f"{where}.lod_bands")
+    bands = [_vec(p, 2, f"{where}.lod_bands[{k}]", 0.0) for k, p in enumerate(bands_json)]
+    edges = [e for p in bands for e in p]
+    if edges != sorted(edges):
+        raise _Bad(f"{where}.lod_bands must be increasing: [start, end] of one band before the next")
+    return StaticObject(levels, bands, name, transform)
+
+
+def parse_asset(data: bytes, source: str = "asset") -> Asset:
+    """Validate and decode the bytes of a ``.vitrina`` file. Arrays are read-only views into ``data``."""
+    try:
+        return _parse(memoryview(data))
+    except _Bad as exc:
+        raise VitrinaError(f"{source}: {exc}") from None
+
+
+def _parse(data: memoryview) -> Asset:
+    if len(data) < _HEADER.size or bytes(data[:4]) != MAGIC:
+        raise _Bad("not a vitrina asset (no 'VTRN' magic at the start)")
+    _, version, total = _HEADER.unpack_from(data, 0)
+    if version != VERSION:
+        raise _Bad(f"asset format version {version}; this vitrina reads version {VERSION} only "
+                   "(re-bake the run, or update vitrina)")
+    if total != len(data):
+        raise _Bad(f"the header says {total} bytes but the file has {len(data)} (truncated or damaged)")
+    pos = _HEADER.size
+    chunks = {}
+    for expected in (CHUNK_JSON, CHUNK_BIN):
+        if pos + _CHUNK.size > len(data):
+            raise _Bad(f"file ends before the {expected.rstrip(bytes(1)).decode()} chunk")
+        length, kind = _CHUNK.unpack_from(data, pos)
+        if kind != expected:
+            raise _Bad(f"chunk at byte {pos} is {kind!r}, expected {expected!r}")
+        pos += _CHUNK.size
+        if length > len(data) - pos:
+            raise _Bad(f"the {kind!r} chunk claims {length} bytes, past the end of the file")
+        chunks[kind] = (pos, length)
+        pos += length
+    if pos != len(data):
+        raise _Bad(f"{len(data) - pos} stray bytes after the BIN chunk")
+    start, length = chunks[CHUNK_BIN]
+    if start % ALIGN:
+        raise _Bad(f"the BIN chunk starts at byte {start}, not on a {ALIGN}-byte boundary")
+    binary = data[start:start + length]
+    json_start, json_length = chunks[CHUNK_JSON]
+    try:
+        doc = json.loads(bytes(data[json_start:json_start + json_length]).decode("utf-8"),
+                         parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise _Bad(f"the JSON chunk is not valid UTF-8 JSON ({str(exc).splitlines()[0][:80]})") from None
+    doc = _obj(doc, "JSON")
+    head = _obj(_key(doc, "asset", "JSON"), "asset")
+    if head.get("format") != "vitrina" or head.get("version") != VERSION:
+        raise _Bad(f"the JSON's asset.format/version are not 'vitrina'/{VERSION}")
+    views = _key(doc, "views", "JSON")
+    if not isinstance(views, list):
+        raise _Bad("views must be a list")
+    for i, v in enumerate(views):
+        v = _obj(v, f"views[{i}]")
+        off = _int(_key(v, "offset", f"views[{i}]"), f"views[{i}].offset", 0, length)
+        n = _int(_key(v, "length", f"views[{i}]"), f"views[{i}].length", 0, length - off)
+        if off % ALIGN:
+            raise _Bad(f"views[{i}].offset {off} is not a multiple of {ALIGN}")
+        views[i] = {"offset": off, "length": n}
+    scene = _obj(_key(doc, "scene", "JSON"), "scene")
+    corners = _list(_key(scene, "box", "scene"), 2, "scene.box")
+    box = np.array([_vec(c, 3, f"scene.box[{i}]") for i, c in enumerate(corners)])
+    if np.any(box[1] <= box[0]):
+        raise _Bad("scene.box must have min < max on every axis")
+    background = _vec(_key(scene, "background", "scene"), 3, "scene.background", 0.0, 1.0)
+    objects = _key(doc, "objects", "JSON")
+    if not isinstance(objects, list):
+        raise _Bad("objects must be a list")
+    static, skipped = None, []
+    for i, o in enumerate(objects):
+        o = _obj(o, f"objects[{i}]")
+        kind = _key(o, "kind", f"objects[{i}]")
+        if kind != "static":
+            skipped.append(f"{o.get('name', i)} ({kind})")  # a later format minor's object: not drawn here
+            continue
+        if static is not None:
+            raise _Bad("more than one static object")
+        static = _static(o, binary, views, box, f"objects[{i}]")
+    if static is None:
+        raise _Bad("no static object")
+    lod, bake = doc.get("lod", {}), doc.get("bake", {})
+    if not isinstance(lod, dict) or not isinstance(bake, dict):
+        raise _Bad("lod and bake must be JSON objects")
+    return Asset((tuple(box[0]), tuple(box[1])), background, static, lod, bake, skipped)
+
+
+def read_asset(path: Path) -> Asset:
+    """Read and validate a ``.vitrina`` file; a missing, corrupt or truncated file is one VitrinaError line."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise VitrinaError(f"no asset at {path}; bake one first (vitrina bake RUN -o {path.name})") from None
+    except OSError as exc:
+        raise VitrinaError(f"cannot read {path}: {exc.strerror or exc}") from None
+    return parse_asset(data, str(path))
