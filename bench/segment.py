@@ -9,10 +9,13 @@ Cases (all automatic: the datasets' own masks and alpha are only the reference):
   and the whole call <= 60 s (the "20 images at 800x600" budget).
 - lego: blender_lego_400 train frames 0, 5, ..., 95 composited on white and given as RGB only (the
   alpha is dropped before segmentation); product IoU against alpha >= 0.5 must be >= 0.90.
-- synth: vitrina.synth's watch, bottle and box, 20 views at 400x300 with their exact sparse points;
-  3-class mean IoU (per view, then averaged) >= 0.85.
-- variants: the measurement behind the design, on DTU, LEGO and the synthetic watch: the first
-  GrabCut alone against the default (first cut, voxel volume, second cut).
+- synth: vitrina.synth's watch, bottle and box, 20 views at 400x300 with the sparse points the
+  scene ships (exact surface samples); 3-class mean IoU (per view, then averaged) >= 0.85.
+- synth-sfm: the same scenes with SfM points triangulated from their images instead (as a real
+  capture has them: fewer, and none on plain surfaces); reported, no bound.
+- variants: the measurement behind the design, on DTU, LEGO and the synthetic watch and box (SfM
+  points): the first GrabCut alone, no stand cut, and the default (first cut, voxel volume,
+  second cut, stand cut).
 IoU figures are means over views. Timings on a shared 2-core machine vary: the load average before
 each case is recorded beside it. Prints a table and writes bench/results/segment.json.
 """
@@ -51,12 +54,13 @@ def lego() -> tuple[Scene, list[np.ndarray]]:
     return Scene(cameras=ref.cameras, images=rgb, scene_box=ref.scene_box, background=ref.background), truth
 
 
-def synth(product: str) -> tuple[Scene, list[np.ndarray]]:
+def synth(product: str, sfm: bool = False) -> tuple[Scene, list[np.ndarray]]:
     from vitrina.synth import SynthConfig, render_static
 
     scene = render_static(SynthConfig(product=product, n_views=20, width=400, height=300))
     truth = list(scene.masks)
-    return dataclasses.replace(scene, masks=None), truth
+    scene = dataclasses.replace(scene, masks=None)
+    return (with_points(dataclasses.replace(scene, points=None)) if sfm else scene), truth
 
 
 def measure(case: str, scene: Scene, truth: list[np.ndarray], config: SegmentConfig, variant: str) -> dict:
@@ -98,27 +102,32 @@ def run(case: str) -> list[dict]:
         return [measure("lego", *lego(), AUTOMATIC, "default")]
     if case == "synth":
         return [measure(f"synth:{p}", *synth(p), AUTOMATIC, "default") for p in ("watch", "bottle", "box")]
+    if case == "synth-sfm":
+        return [measure(f"synth-sfm:{p}", *synth(p, sfm=True), AUTOMATIC, "default") for p in ("watch", "bottle", "box")]
     if case == "variants":
         rows = []
-        for name, (scene, truth) in (("dtu", dtu()), ("lego", lego()), ("synth:watch", synth("watch"))):
+        scenes = (("dtu", dtu()), ("lego", lego()), ("synth-sfm:watch", synth("watch", sfm=True)),
+                  ("synth-sfm:box", synth("box", sfm=True)))
+        for name, (scene, truth) in scenes:
             scene = with_points(scene)
             for variant, cfg in (("first cut only", dataclasses.replace(AUTOMATIC, multiview=False)),
-                                 ("+ volume, 2nd cut", AUTOMATIC)):
-                rows.append(measure(name, scene, truth, cfg, variant))
+                                 ("no stand cut", dataclasses.replace(AUTOMATIC, stand_cut=False)),
+                                 ("default", AUTOMATIC)):
+                rows.append(measure(name, scene, truth, cfg, variant if variant != "default" else "all (default)"))
         return rows
-    raise SystemExit(f"unknown case '{case}'; choose from: dtu, lego, synth, variants")
+    raise SystemExit(f"unknown case '{case}'; choose from: dtu, lego, synth, synth-sfm, variants")
 
 
 def main(cases: list[str]) -> int:
     rows = []
-    print(f"{'case':13} {'variant':18} {'views':>5} {'size':>8} {'product':>8} {'min':>6} {'stand':>6} "
+    print(f"{'case':16} {'variant':15} {'views':>5} {'size':>8} {'product':>8} {'min':>6} {'stand':>6} "
           f"{'mean3':>6} {'wall s':>7} {'load':>5}  result")
     for case in cases:
         for row in run(case):
             rows.append(row)
             verdict = "" if "pass" not in row else "pass" if row["pass"] else "FAIL: " + ", ".join(
                 k for k, ok in row["checks"].items() if not ok)
-            print(f"{row['case']:13} {row['variant']:18} {row['views']:5d} {row['size']:>8} {row['product_iou']:8.4f} "
+            print(f"{row['case']:16} {row['variant']:15} {row['views']:5d} {row['size']:>8} {row['product_iou']:8.4f} "
                   f"{row['product_iou_min']:6.3f} {row['stand_iou']:6.3f} {row['mean3_iou']:6.3f} {row['wall_s']:7.1f} "
                   f"{row['load_before'][0]:5.2f}  {verdict}", flush=True)
     out = Path(__file__).parent / "results" / "segment.json"
@@ -133,4 +142,4 @@ def main(cases: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:] or ["dtu", "lego", "synth", "variants"]))
+    sys.exit(main(sys.argv[1:] or ["dtu", "lego", "synth", "synth-sfm", "variants"]))

@@ -185,8 +185,9 @@ def _segment_parser(verbs) -> None:
     segment.add_argument("-o", "--out", type=Path,
                          help="write a new scene/ with the views and their masks here (default: into DATA's own "
                               "transforms.json scene)")
-    segment.add_argument("--views", help="which frames: all (default), a split (train), a slice (0:20:2), "
-                                         "a split's slice (train[::5]) or indices (0,5,10)")
+    segment.add_argument("--views", metavar="SPEC",
+                         help="which frames: all (default), a split (train), a slice (0:20:2), "
+                              "a split's slice (train[::5]) or indices (0,5,10)")
     segment.add_argument("--masks", type=Path, metavar="DIR",
                          help="your masks, named after the images (binary product masks or 0/1/2 label maps); "
                               "they always win")

@@ -236,12 +236,20 @@ def plane_axes(normal: np.ndarray, spread: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(normal, e1), normal])
 
 
-def padded_box(origin: np.ndarray, axes: np.ndarray, points: np.ndarray, margin: float, pad: float,
-               floor: float | None = None) -> Box:
+def padded_box(origin: np.ndarray, axes: np.ndarray, points: np.ndarray, focus: np.ndarray, margin: float,
+               pad: float, floor: float | None = None) -> Box:
     """The box (frame ``origin``, ``axes``) around the 1st-99th percentile of ``points`` per axis,
-    grown by ``margin`` of its size plus ``pad`` on each side; ``floor`` sets its lowest height."""
+    at least twice as high above its floor as ``focus`` (world), grown by ``margin`` of its size plus
+    ``pad`` on each side; ``floor`` sets its lowest height.
+
+    Twice the focus, because the cameras aim at the product's middle while SfM may find no points on
+    its upper part (a bottle's plain glass neck and cap above a textured label).
+    """
     local = (points - origin) @ axes.T
     lo, hi = np.percentile(local, 1, axis=0), np.percentile(local, 99, axis=0)
+    if floor is not None:
+        lo[2] = floor
+    hi[2] = max(hi[2], 2 * ((focus - origin) @ axes[2]) - lo[2])
     grow = margin * (hi - lo) + pad
     lo, hi = lo - grow, hi + grow
     if floor is not None:
@@ -291,7 +299,7 @@ def analyse(points: np.ndarray | None, cameras: Cameras, cfg: GeometryConfig | N
     geo.stats["product_points"] = len(product)
     if plane is None:
         if geo.box is None:
-            geo.box = padded_box(focus, np.eye(3), product, cfg.box_margin, 2 * tol)
+            geo.box = padded_box(focus, np.eye(3), product, focus, cfg.box_margin, 2 * tol)
         return geo
 
     origin = focus - (plane[:3] @ focus + plane[3]) * plane[:3]
@@ -321,5 +329,5 @@ def analyse(points: np.ndarray | None, cameras: Cameras, cfg: GeometryConfig | N
                          f"like the image borders and goes only {depth:.3g} down, so it is the product's base")
         product = geo.product_points = np.concatenate([product, patch, below[under]])
     if geo.box is None:
-        geo.box = padded_box(origin, axes, product, cfg.box_margin, 2 * tol, floor=-tol if geo.stand else None)
+        geo.box = padded_box(origin, axes, product, focus, cfg.box_margin, 2 * tol, floor=-tol if geo.stand else None)
     return geo

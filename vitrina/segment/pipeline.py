@@ -9,8 +9,11 @@ own mask (unless ``use_dataset_masks`` is off), an automatic one. Automatic mask
 3. a voxel volume over the box that keeps what most views call product, projected into every view,
    and a second GrabCut around that silhouette (the multi-view consistency; ``multiview=False``
    skips it): it removes what one view alone calls product and fills what one view alone misses;
-4. the stand prism projected into every view; the product is drawn over it.
-Given masks take part in step 3 with ``given_weight`` votes each.
+4. the stand prism projected into every view, then a GrabCut of stand against background in a
+   prism twice as wide (``stand_cut``): the prism is only the hull of the stand's SfM points,
+   which stop short of its edges. The product is drawn over the stand.
+Given masks take part in step 3 with ``given_weight`` votes each. bench/segment.py measures each
+step against its absence.
 """
 from __future__ import annotations
 
@@ -39,6 +42,8 @@ class SegmentConfig:
     - ``band``: px of the ring around the volume's silhouette that the second cut may reassign.
     - ``given_weight``: votes of a user's or the dataset's mask in the volume (an automatic one: 1).
     - ``min_points``: fewer scene points than this are triangulated anew from the images.
+    - ``stand_cut``: refine the stand by colour within its prism grown by ``stand_reach`` of its
+      width (and down to the product's height below the support).
     - ``product_box``: ``(x0, y0, z0, x1, y1, z1)`` scene units, replaces the box found from points.
     - ``use_dataset_masks``: read the dataset's own masks (else compute automatic ones for them).
     """
@@ -53,7 +58,7 @@ class SegmentConfig:
     given_weight: float = 3.0
     min_points: int = 50
     stand_cut: bool = True
-    stand_reach: float = 0.5
+    stand_reach: float = 1.0
     product_box: tuple[float, ...] | None = None
     use_dataset_masks: bool = True
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
@@ -167,14 +172,17 @@ def automatic(scene: Scene, cfg: SegmentConfig, todo: list[int], given: dict[int
         seeds = refine.disc_mask(region.shape, cams, i, geo.product_points, cfg.seed_radius)
         first[i] = refine.grabcut(images[i], refine.first_trimap(images[i], region, seeds), cfg.iterations)
     lap("grabcut")
+    log(f"first cut of {len(todo)} views: {timings['grabcut']:.1f} s")
     masks = first
     if cfg.multiview:
         centers, cell = refine.voxel_centers(geo.box, cfg.volume_resolution)
-        views = [(product | first)[i] for i in range(len(scene))]
+        both = product | first
+        views = [both[i] for i in range(len(scene))]
         weights = np.array([cfg.given_weight if i in given else 1.0 for i in range(len(scene))])
         occupied = centers[refine.carve(centers, cams, views, weights, cfg.keep)]
         hulls = {i: refine.splat(occupied, cell, cams, i) for i in todo}
         lap("volume")
+        log(f"volume: {len(occupied)} of {len(centers)} voxels are product; second cut")
         masks = {i: refine.grabcut(images[i], refine.hull_trimap(hulls[i], first[i], cfg.band), cfg.iterations)
                  for i in todo}
         lap("second_grabcut")

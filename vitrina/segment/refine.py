@@ -1,7 +1,9 @@
 """Per-image refinement by colour (OpenCV GrabCut) and multi-view consistency (a voxel volume).
 
 Images are cut at a reduced working size (``SegmentConfig.work_size`` on the long side): GrabCut's
-time grows with the pixel count, and bench/segment.py measured no loss from 400 px against 600 px.
+time grows with the pixel count, and 400 px lost nothing against 600 px on 20 DTU views (product
+IoU 0.944 and 0.934; 300 px: 0.938, but LEGO and synth lost 0.6-2 points there). Scaling labels
+back up costs at most 0.005 IoU (DTU's own masks, down to 400 px and up again: 0.995).
 Only RGB reaches this module: RGBA images are composited on the scene's background first
 (:meth:`Scene.load_image`), so an alpha channel is never an input.
 """
