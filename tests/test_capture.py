@@ -18,6 +18,7 @@ from vitrina import datasets
 from vitrina.capture import (CaptureConfig, CaptureError, intake, pose_errors, process,
                              triangulate_known_poses)
 from vitrina.cli import main
+from vitrina.segment import class_ious
 
 FERN_ROTATION_DEG, FERN_CENTER_REL = 1.0, 0.02  # issue 3 acceptance bounds
 
@@ -232,6 +233,16 @@ def test_synth_capture_rotation_error_and_product_at_origin(synth, tmp_path):
         product.append(origins + synth.load_depth(i)[rows, cols, None] * dirs)
     product = np.concatenate(product) @ inverse[:3, :3].T + inverse[:3, 3]
     assert np.abs(product).max() <= 1.0 and np.ptp(product, axis=0).max() > 0.8  # fits, and fills it
+    # process segments the views (vitrina.segment): masks/ against the exact labels (measured: product
+    # 0.68-0.87, its brown strap is the floor's colour; stand 0.98; at 399x299 after undistortion).
+    assert report["segment"]["sources"]["automatic"] == 20 and report["segment"]["geometry"]["stand"]
+    ious = []
+    for k, path in enumerate(scene.image_paths):
+        mask = scene.load_mask(k)
+        truth = synth.load_mask(int(path.stem.split("_")[1]))
+        truth = cv2.resize(truth, mask.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        ious.append(class_ious(mask, truth))
+    assert np.mean([v[datasets.PRODUCT] for v in ious]) >= 0.6 and np.mean([v[datasets.STAND] for v in ious]) >= 0.8
 
 
 def depth_relative_errors(sparse: np.ndarray, truth: np.ndarray) -> np.ndarray:

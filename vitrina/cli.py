@@ -14,7 +14,7 @@ from vitrina.errors import VitrinaError
 # Verb -> (one-line description, issue that builds it, or None once it exists).
 VERBS = {
     "process": ("photos or a video -> a posed, normalised scene/ (COLMAP SfM via pycolmap)", None),
-    "segment": ("product / stand / background label maps for a scene", 5),
+    "segment": ("product / stand / background label maps for a scene", None),
     "train": ("optimise a radiance field on a scene (static, or --dynamic)", None),
     "compose": ("place a dynamic object in a static scene from 4+ marker points", 8),
     "bake": ("bake a trained run into a compact .vitrina asset (LOD, pruning, quantization)", None),
@@ -67,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="COLMAP camera model shared by all images (default: SIMPLE_RADIAL)")
     process.add_argument("--keep-blurry", action="store_true", help="keep blurred photos (flagged) instead of dropping them")
     process.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    process.add_argument("--no-segment", action="store_true", help="skip the product / stand / background masks")
     process.add_argument("--json", action="store_true", help="print the capture report as JSON")
 
     train = verbs.choices["train"]
@@ -93,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--every", type=int, default=1, help="render every N-th frame of the split (default 1)")
     ev.add_argument("-o", "--out", type=Path, required=True, help="folder for <frame stem>.png and metrics.json")
     _bake_render_parsers(verbs)
+    _segment_parser(verbs)
     return parser
 
 
@@ -174,6 +176,56 @@ def _bake_render_parsers(verbs) -> None:
     render.add_argument("--json", action="store_true", help="print the render summary as JSON")
 
 
+def _segment_parser(verbs) -> None:
+    segment = verbs.choices["segment"]
+    segment.epilog = ("examples:\n  vitrina segment scene/                  # masks/ into the scene, referenced by transforms.json\n"
+                      "  vitrina segment ../shared/data/dtu_scan65_800 -o scene/ --views 0:49:3 --auto\n"
+                      "  vitrina segment scene/ --masks my_masks/ --product-box=-0.5,-0.5,-0.4,0.5,0.5,0.6")
+    segment.add_argument("data", type=Path, help="a scene/ or any dataset vitrina reads")
+    segment.add_argument("-o", "--out", type=Path,
+                         help="write a new scene/ with the views and their masks here (default: into DATA's own "
+                              "transforms.json scene)")
+    segment.add_argument("--views", metavar="SPEC",
+                         help="which frames: all (default), a split (train), a slice (0:20:2), "
+                              "a split's slice (train[::5]) or indices (0,5,10)")
+    segment.add_argument("--masks", type=Path, metavar="DIR",
+                         help="your masks, named after the images (binary product masks or 0/1/2 label maps); "
+                              "they always win")
+    segment.add_argument("--product-box", metavar="x0,y0,z0,x1,y1,z1",
+                         help="the box the product is in, scene units (instead of the one found from SfM points)")
+    segment.add_argument("--auto", action="store_true",
+                         help="compute masks even where the dataset has its own (DTU mask/, Blender alpha, ...)")
+    segment.add_argument("--overwrite", action="store_true", help="replace an existing -o folder")
+    segment.add_argument("--json", action="store_true", help="print the segmentation report as JSON")
+
+
+def cmd_segment(args) -> int:
+    from vitrina import datasets
+    from vitrina.segment import SegmentConfig, save, segment
+    from vitrina.segment.output import check_destination
+
+    box = None
+    if args.product_box is not None:
+        try:
+            box = tuple(float(v) for v in args.product_box.split(","))
+        except ValueError:
+            raise VitrinaError(f"--product-box {args.product_box}: expected six numbers x0,y0,z0,x1,y1,z1") from None
+    config = SegmentConfig(product_box=box, use_dataset_masks=not args.auto)
+    scene = datasets.load(args.data)
+    frames = datasets.select_views(scene, args.views)
+    check_destination(scene, args.out, args.overwrite)
+    seg = segment(scene, config, frames, args.masks, log=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+    where = save(scene, seg, args.out, args.overwrite)
+    if args.json:
+        print(json.dumps(seg.report, indent=2))
+        return 0
+    sources = ", ".join(f"{n} {s}" for s, n in seg.report["sources"].items() if n)
+    shares = ", ".join(f"{k} {v:.0%}" for k, v in seg.report["fractions"].items())
+    print(f"{where}: {len(seg.frames)} label maps in masks/ ({sources}); pixels: {shares}; "
+          f"{seg.report['timings_s']['total']:.0f} s")
+    return 0
+
+
 def cmd_bake(args) -> int:
     from vitrina.bake import LodConfig, bake_run, preset
 
@@ -249,7 +301,7 @@ def cmd_process(args) -> int:
 
     config = CaptureConfig(frames=args.frames, max_size=args.max_size, matcher=args.matcher,
                            camera_model=args.camera_model, drop_blurry=not args.keep_blurry,
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, segment=not args.no_segment)
     report = process(args.input, args.out, config, log=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(report, indent=2))
@@ -264,6 +316,7 @@ def cmd_process(args) -> int:
 
 COMMANDS = {"info": cmd_info, "process": cmd_process, "train": cmd_train, "eval": cmd_eval}
 COMMANDS.update(bake=cmd_bake, render=cmd_render)
+COMMANDS.update(segment=cmd_segment)
 
 
 def main(argv: list[str] | None = None) -> int:

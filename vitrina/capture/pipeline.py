@@ -1,7 +1,8 @@
 """``process``: photos or a video -> a posed, normalised ``scene/`` with its capture report.
 
 Stages: intake (read, orient, working copies) -> checks (size, blur, exposure) -> SfM (features,
-matching, mapping) -> undistortion -> normalisation and sparse depth -> write. Each stage reports
+matching, mapping) -> undistortion -> normalisation and sparse depth -> semantic masks
+(:mod:`vitrina.segment`, unless ``segment`` is off) -> write. Each stage reports
 progress through ``log`` and its time in the report. The output appears only when everything
 succeeded (written beside it, then renamed into place).
 """
@@ -41,6 +42,7 @@ class CaptureConfig:
       of black/white pixels above which a photo (more clipped than the set) is dropped.
     - ``min_images`` usable images and ``min_registered`` fraction placed, else a :class:`CaptureError`.
     - ``depth_min_track`` / ``depth_max_error``: which SfM points make the sparse depth maps.
+    - ``segment``: product / stand / background label maps (``masks/``) from the SfM points.
     """
 
     frames: int = 20
@@ -59,6 +61,7 @@ class CaptureConfig:
     depth_max_error: float = 2.0
     seed: int = 0
     overwrite: bool = False
+    segment: bool = True
 
     def __post_init__(self):
         if self.matcher not in ("auto", *sfm.MATCHERS):
@@ -172,10 +175,30 @@ def process(source: Path, out: Path, config: CaptureConfig | None = None, log: L
         log(f"normalise: centre, +z up, scale {norm.scale:.4g}; sparse depth from {int(reliable.sum())} points")
         timings["normalize"] = time.perf_counter() - stage
 
+        if cfg.segment:
+            stage = time.perf_counter()
+            _segment(scene, log)
+            timings["segment"] = time.perf_counter() - stage
         report = _report(source, out, cfg, matcher, shots, skipped, rec, scene, model, reliable, norm)
+        if cfg.segment:
+            report["segment"] = {k: scene.metadata["segment"][k] for k in ("sources", "fractions", "geometry")}
         log(f"write: {out}")
         _write(scene, report, out, cfg.overwrite, timings, started)
     return report
+
+
+def _segment(scene, log: Log) -> None:
+    """Label maps for every view into ``scene.masks`` (written by write_scene as ``masks/``), the
+    segmentation's record into ``scene.metadata["segment"]``."""
+    from vitrina.datasets.scene import SEMANTIC_CLASSES
+    from vitrina.segment import SegmentConfig, segment
+    from vitrina.segment.output import record
+
+    seg = segment(scene, SegmentConfig(), log=lambda msg: log(f"segment: {msg}"))
+    scene.masks, scene.mask_paths, scene.mask_classes = seg.labels, None, dict(SEMANTIC_CLASSES)
+    scene.metadata["segment"] = record(seg, [f"masks/{name}.png" for name in scene.frame_names()])
+    log(f"segment: product {seg.report['fractions']['product']:.0%}, stand {seg.report['fractions']['stand']:.0%} "
+        "of the pixels")
 
 
 def _report(source, out, cfg, matcher, shots, skipped, rec, scene, model, reliable, norm) -> dict:
