@@ -13,11 +13,12 @@ QUIET  := 2>&1 | { grep -v "is ignored: it is neither" || true; }
 setup: $(STAMP)
 
 # torch first and pinned: any looser requirement resolves to a multi-GB CUDA build (shared/notes/platform.md).
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml scripts/system-deps.sh
+	@scripts/system-deps.sh test
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet torch==2.13.0 $(QUIET)
 	$(BIN)/python -m pip install --quiet -e '.[test]' $(QUIET)
-	$(BIN)/python -c "import torch, vitrina; assert torch.__version__.startswith('2.13.0')"
+	$(BIN)/python -c "import torch, vitrina; assert torch.__version__.startswith('2.13.0'); import open3d"
 	@touch $(STAMP)
 
 test: setup

@@ -33,3 +33,63 @@ def test_held_out_product_psnr(trained):
 def test_occupancy_carves_empty_space(trained):
     _, trainer, _ = trained
     assert 0.05 < trainer.occupancy.fraction < 0.9
+
+
+@pytest.fixture(scope="module")
+def small_scene():
+    return render_static(SynthConfig(product="watch", width=80, height=60, n_views=10, n_test=1, seed=3))
+
+
+def _trainer(scene, **overrides):
+    config = TrainConfig(**({"budget_minutes": 5, "max_steps": 100, "rays_per_step": 1024, "log_every": 10_000,
+                             "resolution_schedule": ((0.0, 48),)} | overrides))
+    return Trainer(scene, config, log=lambda record: None)
+
+
+def test_initialisation_from_dense_points_lowers_the_first_loss(data_dir):
+    """The paper's claim on real data: loss at step 0 < 0.05 with initialisation vs 0.12-0.15 without."""
+    from vitrina.capture import triangulate_known_poses
+    from vitrina.datasets import load
+
+    scene = load(data_dir / "blender_lego_400")
+    train = scene.splits["train"][0:100:5]  # 20 views: ~290 points (10 views give only 26)
+    sparse = triangulate_known_poses(scene.subset(train))
+    scene.points, scene.point_colors = sparse.points, sparse.point_colors
+    losses = {}
+    for init in (False, True):
+        trainer = Trainer(scene, TrainConfig(max_steps=1, init_from_points=init, depth_prior=False), train,
+                          log=lambda record: None)
+        trainer.fit()
+        losses[init] = trainer.initial_loss
+    assert losses[True] < 0.05 and losses[False] > 0.1, losses  # measured 0.046 vs 0.114
+
+
+def test_semantic_weights_and_depth_prior_reach_the_rays(small_scene):
+    trainer = _trainer(small_scene)
+    masks = np.concatenate([small_scene.load_mask(i).reshape(-1) for i in trainer.train_frames])
+    expected = np.array([0.1, 0.2, 0.7], np.float32)[masks]
+    assert np.array_equal(trainer.rays.weight.numpy(), expected)
+    confident = (trainer.rays.depth_confidence == 1.0).numpy()
+    assert confident.sum() > 200
+    # the prior distance of the rays with an SfM point is the true one (synth's points are exact)
+    depth = np.concatenate([small_scene.load_depth(i).reshape(-1) for i in trainer.train_frames])
+    truth = depth / trainer.rays.z_scale.numpy()
+    assert np.median(np.abs(trainer.rays.depth.numpy()[confident] - truth[confident])) < 0.01
+    assert _trainer(small_scene, semantic_weights=None).rays.weight is None
+
+
+def test_loss_phases_and_learning_rate_schedule(small_scene):
+    trainer = _trainer(small_scene, init_from_points=False, depth_prior=False)
+    assert trainer.loss_weights(0.0) == trainer.loss_weights(0.39) == (0.5, 0.4, 0.1)
+    assert trainer.loss_weights(0.41) == trainer.loss_weights(1.0) == (0.3, 0.6, 0.1)
+    assert trainer.learning_rate(0.0) == pytest.approx(0.1)
+    assert trainer.learning_rate(0.5) == pytest.approx(0.1 * 0.9 ** 11)  # 22 decays over the budget
+    assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 21)
+
+
+def test_convergence_stops_training_after_a_tail(small_scene):
+    trainer = _trainer(small_scene, init_from_points=False, depth_prior=False, max_steps=10_000,
+                       converge_window=20, converge_tol=10.0, converge_tail=7)  # any change counts as converged
+    fit = trainer.fit()
+    assert fit["converged_at"] == 40 and fit["steps"] == 47
+    assert trainer.learning_rate(0.0) == pytest.approx(0.01)  # the tail runs at a tenth of the rate

@@ -27,10 +27,10 @@ def test_interrupt_saves_and_resume_finishes(data_dir, tmp_path, monkeypatch):
     data, run = data_dir / "dnerf_lego_tiny", tmp_path / "run"
     original = Trainer._train_step
 
-    def interrupt_at_35(self, lr):
+    def interrupt_at_35(self, *args):
         if self.step == 35:
             raise KeyboardInterrupt
-        return original(self, lr)
+        return original(self, *args)
 
     monkeypatch.setattr(Trainer, "_train_step", interrupt_at_35)
     with pytest.raises(VitrinaError, match="--resume"):

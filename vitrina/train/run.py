@@ -23,6 +23,7 @@ from vitrina.errors import VitrinaError
 from vitrina.evaluate import lpips_available, psnr, ssim
 from vitrina.fields.background import EnvironmentMap
 from vitrina.fields.grid import GridFieldConfig
+from vitrina.priors import GeometryPriorConfig
 from vitrina.render.views import render_image
 from vitrina.train.checkpoint import load_field, save_field
 from vitrina.train.trainer import TrainConfig, Trainer
@@ -55,8 +56,13 @@ def config_from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     if "field" in d:
         d["field"] = GridFieldConfig(**d["field"])
-    if "resolution_schedule" in d:
-        d["resolution_schedule"] = tuple(tuple(x) for x in d["resolution_schedule"])
+    if "prior" in d:
+        d["prior"] = GeometryPriorConfig(**d["prior"])
+    for name in ("resolution_schedule", "phases"):  # JSON lists back to the tuples of the defaults
+        if name in d:
+            d[name] = tuple(tuple(x) for x in d[name])
+    if d.get("semantic_weights") is not None:
+        d["semantic_weights"] = tuple(d["semantic_weights"])
     return TrainConfig(**d)
 
 
@@ -113,6 +119,8 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
     log(f"{scene.format} scene: {len(train)} training views, {len(holdout)} held out; "
         f"budget {config.budget_minutes:g} min / {config.max_steps} steps")
     trainer = Trainer(scene, config, train, log=lambda record: None)
+    for note in trainer.notes:
+        log(note)
     if resume and (out / "checkpoints" / "trainer.pt").exists():
         field, occupancy, _ = load_field(out)
         trainer.load_state(field, occupancy, torch.load(out / "checkpoints" / "trainer.pt", weights_only=False))

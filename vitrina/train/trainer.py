@@ -1,25 +1,38 @@
 """The optimisation loop for the static grid field.
 
 Per step: a batch of random training rays is rendered by the fused kernel (occupancy-skipped samples,
-early termination), the appearance loss is back-propagated through it, total variation is added to
-the gradient directly, and Adam updates the grid. The grid grows coarse to fine on a schedule of the
-wall-clock budget, and the occupancy grid is re-derived from the density grid every few steps.
+early termination) and the loss of the paper, ``L = alpha * L_geo + beta * L_app + gamma * L_reg``,
+is back-propagated through it:
+
+- ``L_app``: the photometric error (MSE or L1), each ray weighted by its pixel's semantic class
+  (product 0.7, stand 0.2, background 0.1) when the scene has label maps;
+- ``L_geo``: the rendered ray distance against the depth prior of :mod:`vitrina.priors` (sparse SfM
+  points, confident; the Poisson surface through them, less so), in units of the scene box;
+- ``L_reg``: total variation of density and colour, added to the gradient directly.
+
+alpha, beta, gamma follow the two phases of ``phases`` (geometry first, then appearance). The grid
+grows coarse to fine on a schedule of the budget, the learning rate drops x0.9 ``lr_decays`` times
+over it, the occupancy grid is re-derived from the density every few steps, and training stops early
+when the loss has converged (then runs a short low-rate tail).
 """
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import dataclass, field
+from dataclasses import field as dataclass_field
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vitrina.datasets import Scene
+from vitrina.datasets import BACKGROUND, PRODUCT, STAND, Scene
 from vitrina.fields.background import EnvironmentMap
 from vitrina.fields.grid import GridField, GridFieldConfig
 from vitrina.fields.regularizers import add_tv_grad
+from vitrina.priors import GeometryPriorConfig, build_geometry_prior, prior_depths
 from vitrina.render import OccupancyGrid
+from vitrina.render.sampling import ray_box
 from vitrina.render.fused import render_rays_fused
 from vitrina.render.views import render_image
 from vitrina.train.rays import build_ray_bank
@@ -34,9 +47,18 @@ class TrainConfig:
     resolution_schedule: tuple = ((0.0, 64), (0.15, 96), (0.35, 128), (0.55, 160))
     field: GridFieldConfig = field(default_factory=GridFieldConfig)
     lr: float = 0.1
-    lr_final: float = 0.01  # exponential decay from lr to lr_final over the budget
-    tv_density: float = 1e-4
-    tv_colour: float = 1e-3
+    # the paper's "x0.9 every 1000 steps", scaled to the budget: lr drops x lr_decay at lr_decays
+    # evenly spaced points of it (22 decays end at ~0.1 x lr)
+    lr_decay: float = 0.9
+    lr_decays: int = 22
+    # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
+    phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
+    appearance_loss: str = "mse"  # "mse" or "l1"
+    # semantic weights of L_app per class (background, stand, product); None: uniform
+    semantic_weights: tuple | None = (0.1, 0.2, 0.7)
+    # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step
+    tv_density: float = 6e-4
+    tv_colour: float = 6e-3
     tv_voxels: int = 20_000
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
@@ -53,11 +75,27 @@ class TrainConfig:
     # reaching out of the product box, which an environment map at infinity cannot explain
     # (None: 1.0 with a constant background, 1.5 with an environment map; measured on synth: +1.6 dB)
     box_scale: float | None = None
-    # geometric initialisation from the scene's sparse points: cells within `init_radius` cells of a
-    # point start occupied and denser, the rest start empty (off when the scene has no points)
+    # geometric initialisation from the scene's sparse points: outlier filter + Poisson surface ->
+    # dense points (geometry_prior); cells within `init_radius` cells of a point start occupied, denser
+    # and with the point's colour, the rest start empty (off when the scene has no points)
     init_from_points: bool = True
+    # where the sparse points come from: "auto" = the scene's own, else triangulated on the training
+    # views with the poses held fixed (known-pose datasets); "scene"; "triangulate" (always)
+    points: str = "auto"
+    geometry_prior: bool = True  # densify the points by Poisson (False: the sparse points alone)
+    prior: GeometryPriorConfig = dataclass_field(default_factory=GeometryPriorConfig)
+    depth_prior: bool = True  # L_geo (needs the geometry prior)
+    surface_confidence: float = 0.2  # L_geo weight of the Poisson depth (SfM points' depth: 1)
+    # convergence: stop when the mean loss of the last `converge_window` steps differs from the
+    # window before by less than `converge_tol` (relative), then train `converge_tail` more steps at
+    # a tenth of the learning rate
+    converge_window: int = 500
+    converge_tol: float = 1e-5
+    converge_tail: int = 200
     init_radius: int = 2
-    init_density: float = 2.0  # raw density added around the points (softplus(2 - 4) ~ 0.13 / unit)
+    # raw density added around the points: softplus(6 - 4) ~ 2.1 / unit, opaque over a few voxels, so the
+    # first render already shows the object (lego-20 step-0 MSE 0.046 vs 0.114 uninitialised; 0.105 at 2.0)
+    init_density: float = 6.0
     shrink_box: bool = True  # at each growth stage, fit the box to the occupied cells
     shrink_margin: int = 2  # cells of margin around them
     seed: int = 0
@@ -78,40 +116,120 @@ class Trainer:
         centre, half = box.mean(0), 0.5 * (box[1] - box[0]) * scale
         self.box = torch.stack([centre - half, centre + half])
         self.background = torch.as_tensor(scene.background, dtype=torch.float32)
-        self.rays = build_ray_bank(scene, self.train_frames)
+        weights = dict(zip((BACKGROUND, STAND, PRODUCT), config.semantic_weights)) if config.semantic_weights else None
+        self.rays = build_ray_bank(scene, self.train_frames, weights)
         first_res = config.resolution_schedule[0][1]
         self.field = GridField(config.field, self.box, resolution=first_res)
         self.occupancy = OccupancyGrid(self.box, config.occupancy_resolution)
+        self.extent = float((self.box[1] - self.box[0]).max())  # scene units per unit of L_geo
+        self.notes: list[str] = []  # what the priors did, for the log
+        self.notes.append("semantic weights: " + ("per class from the label maps" if self.rays.weight is not None
+                          else "off (no label maps)" if config.semantic_weights else "off"))
+        self.prior = None
         self.initialised_from_points = False
-        if config.init_from_points and scene.points is not None and len(scene.points):
-            self.initialised_from_points = self.init_from_points(scene.points)
+        points, colors = self._sparse_points()
+        points = None if points is None else np.asarray(points, dtype=np.float32)
+        has_points = points is not None and len(points) > 0
+        if not (config.init_from_points or (config.geometry_prior and config.depth_prior)):
+            self.notes.append("geometric init and depth prior: off")
+        elif not has_points:
+            self.notes.append("geometric init and depth prior: off (the scene has no sparse points)")
+        if has_points:  # only what the field can represent: points outside its box would pull density
+            inside = ((points >= self.box[0].numpy()) & (points <= self.box[1].numpy())).all(-1)
+            points, colors = points[inside], None if colors is None else colors[inside]
+        if has_points and config.geometry_prior and (config.init_from_points or config.depth_prior):
+            self.prior = build_geometry_prior(points, colors, config.prior)
+            self.notes.append(f"geometry prior: {self.prior.summary()}" if self.prior else
+                              f"geometry prior: off ({len(points)} points are too few for a surface)")
+        if has_points and config.init_from_points:
+            if self.prior is not None:
+                points, colors = self.prior.dense_points, self.prior.dense_colors
+            self.initialised_from_points = self.init_from_points(points, colors)
+            self.notes.append(f"init from {'dense' if self.prior is not None else 'sparse'} points: "
+                              f"{'on' if self.initialised_from_points else 'off (fewer than 50 inside the box)'}")
+        if self.prior is not None and config.depth_prior:
+            self._add_depth_prior()
         self.optimizer = self._make_optimizer()
         self.step = 0
         self.elapsed = 0.0  # training seconds so far (survives a resume)
         self.stage = 1  # index of the next resolution_schedule entry
         self.history: list[dict] = []
         self.initial_loss: float | None = None
+        self.losses: list[float] = []  # total loss per step, for the convergence test
+        self.tail_end: int | None = None  # set when converged: the step at which training stops
 
     @torch.no_grad()
-    def init_from_points(self, points) -> bool:
-        """Start occupied (and denser) only near the sparse points inside the box. Returns False, and
-        changes nothing, when fewer than 50 points fall inside it."""
-        pts = torch.as_tensor(points, dtype=torch.float32)
+    def init_from_points(self, points, colors=None) -> bool:
+        """Start occupied (and denser) only near ``points (P, 3)`` inside the box, with their colours
+        (``colors (P, 3)`` uint8, optional). Returns False, and changes nothing, when fewer than 50
+        points fall inside it."""
+        pts = torch.as_tensor(np.asarray(points), dtype=torch.float32)
         rel = (pts - self.box[0]) / (self.box[1] - self.box[0])
-        rel = rel[((rel >= 0) & (rel < 1)).all(-1)]
-        if len(rel) < 50:
+        inside = ((rel >= 0) & (rel < 1)).all(-1)
+        if int(inside.sum()) < 50:
             return False
-        g, r = self.occupancy.resolution, self.field.resolution
-        near = torch.zeros(g, g, g)
+        rel = rel[inside]
+        g, r, k = self.occupancy.resolution, self.field.resolution, 2 * self.config.init_radius + 1
         idx = (rel * g).long()
-        near[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
-        k = 2 * self.config.init_radius + 1
-        near = F.max_pool3d(near[None, None], k, 1, self.config.init_radius)[0, 0]
+        flat = (idx[:, 0] * g + idx[:, 1]) * g + idx[:, 2]
+        count = torch.zeros(g ** 3).index_add_(0, flat, torch.ones(len(flat))).view(1, 1, g, g, g)
+        near = F.max_pool3d((count > 0).float(), k, 1, self.config.init_radius)[0, 0]
         self.occupancy = OccupancyGrid(self.box, g, near > 0)
         # the same neighbourhood at field resolution raises the initial density there
         vertex = F.interpolate(near[None, None], size=(r, r, r), mode="trilinear", align_corners=True)[0, 0]
         self.field.density += self.config.init_density * vertex.reshape(-1, 1)
+        if colors is not None:
+            # mean colour of the points in each neighbourhood, as the logit the field stores
+            rgb = torch.as_tensor(np.asarray(colors), dtype=torch.float32)[inside] / 255.0
+            sums = torch.zeros(g ** 3, 3).index_add_(0, flat, rgb).T.reshape(1, 3, g, g, g)
+            sums, count = (F.avg_pool3d(x, k, 1, self.config.init_radius) for x in (sums, count))
+            mean = (sums / count.clamp(min=1e-6)).clamp(0.02, 0.98)
+            logit = F.interpolate(torch.log(mean / (1 - mean)), size=(r, r, r), mode="trilinear", align_corners=True)
+            known = F.interpolate((count > 0).float(), size=(r, r, r), mode="trilinear", align_corners=True) > 0.5
+            dc = (self.config.field.sh_degree + 1) ** 2  # channel-major coefficients: DC of channel c at c * dc
+            for c in range(3):
+                column = self.field.colour[:, c * dc]
+                column[known.reshape(-1)] = logit[0, c].reshape(-1)[known.reshape(-1)]
         return True
+
+    def _sparse_points(self):
+        """``(points (P, 3), colors (P, 3) uint8)`` for the priors, or ``(None, None)``."""
+        cfg, scene = self.config, self.scene
+        if not (cfg.init_from_points or (cfg.geometry_prior and cfg.depth_prior)):
+            return None, None
+        if cfg.points == "scene" or (cfg.points == "auto" and scene.points is not None and len(scene.points)):
+            return scene.points, scene.point_colors
+        if cfg.points not in ("auto", "triangulate"):
+            raise ValueError(f"points must be auto, scene or triangulate, not {cfg.points!r}")
+        from vitrina.capture import CaptureError, triangulate_known_poses  # capture imports pycolmap
+
+        try:
+            sparse = triangulate_known_poses(scene.subset(self.train_frames))
+        except CaptureError as error:
+            self.notes.append(f"sparse points: none ({error})")
+            return None, None
+        self.notes.append(f"sparse points: {len(sparse.points)} triangulated on the {len(self.train_frames)} "
+                          f"training views with the poses fixed")
+        return sparse.points, sparse.point_colors
+
+    def _add_depth_prior(self) -> None:
+        """Per training ray: the prior's distance along the ray and its confidence (``rays.depth``)."""
+        cams, frames = self.scene.cameras, self.train_frames
+        if len({(int(cams.height[i]), int(cams.width[i])) for i in frames}) > 1:
+            self.notes.append("depth prior: off (training views of different sizes)")
+            return
+        tolerance = self.config.prior.visibility_tolerance * self.extent
+        points, surface = (torch.from_numpy(d.reshape(-1)) for d in prior_depths(self.prior, cams, frames, tolerance))
+        confident = points > 0
+        distance = torch.where(confident, points, surface) / self.rays.z_scale  # z-depth -> ray distance
+        confidence = torch.where(confident, 1.0, torch.where(surface > 0, self.config.surface_confidence, 0.0))
+        # a target the ray cannot reach inside the box would only pull density onto the box's faces
+        t_near, t_far = ray_box(self.rays.origins, self.rays.dirs, self.box)
+        confidence[(distance < t_near) | (distance > t_far)] = 0.0
+        self.rays.depth, self.rays.depth_confidence = distance, confidence.float()
+        confident &= confidence > 0
+        self.notes.append(f"depth prior: {int(confident.sum())} rays from points, "
+                          f"{int(((confidence > 0) & ~confident).sum())} from the surface")
 
     @torch.no_grad()
     def grow(self, resolution: int) -> None:
@@ -172,12 +290,16 @@ class Trainer:
                 progress = max(self.elapsed / budget, self.step / cfg.max_steps)
                 if progress >= 1.0:
                     break
+                if self.tail_end is not None and self.step >= self.tail_end:
+                    break
                 while self.stage < len(cfg.resolution_schedule) and progress >= cfg.resolution_schedule[self.stage][0]:
                     self.grow(cfg.resolution_schedule[self.stage][1])
                     self.stage += 1
-                record = self._train_step(cfg.lr * (cfg.lr_final / cfg.lr) ** progress)
+                record = self._train_step(self.learning_rate(progress), progress)
+                self._check_convergence(record["loss"])
                 if self.step % cfg.log_every == 0:
-                    record |= {"step": self.step, "time": round(time.perf_counter() - start, 2), "progress": progress}
+                    record |= {"step": self.step, "time": round(time.perf_counter() - start, 2), "progress": progress,
+                               "converged": self.tail_end is not None}
                     self.history.append(record)
                     self.log(record)
                     if on_log:
@@ -192,33 +314,77 @@ class Trainer:
         self.update_occupancy()
         if on_checkpoint:
             on_checkpoint(self)
-        return {"steps": self.step, "seconds": self.elapsed}
+        return {"steps": self.step, "seconds": self.elapsed,
+                "converged_at": None if self.tail_end is None else self.tail_end - self.config.converge_tail}
 
-    def _train_step(self, lr: float) -> dict:
+    def learning_rate(self, progress: float) -> float:
         cfg = self.config
+        lr = cfg.lr * cfg.lr_decay ** math.floor(progress * cfg.lr_decays)
+        return lr * 0.1 if self.tail_end is not None else lr
+
+    def loss_weights(self, progress: float) -> tuple[float, float, float]:
+        """``(alpha, beta, gamma)`` of the phase that ``progress`` (fraction of the budget) is in."""
+        current = self.config.phases[0]
+        for phase in self.config.phases:
+            if progress >= phase[0]:
+                current = phase
+        return tuple(current[1:])
+
+    def _check_convergence(self, loss: float) -> None:
+        """The paper's test: the mean loss over a window changed by < converge_tol (relative)."""
+        cfg, w = self.config, self.config.converge_window
+        self.losses.append(loss)
+        if self.tail_end is not None or w <= 0 or len(self.losses) < 2 * w or self.step % w:
+            return
+        last, before = np.mean(self.losses[-w:]), np.mean(self.losses[-2 * w:-w])
+        if abs(last - before) <= cfg.converge_tol * abs(before):
+            self.tail_end = self.step + cfg.converge_tail
+        del self.losses[:-w]
+
+    def _train_step(self, lr: float, progress: float = 0.0) -> dict:
+        cfg, rays = self.config, self.rays
+        alpha, beta, gamma = self.loss_weights(progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        origins, dirs, target = self.rays.batch(cfg.rays_per_step, self.generator)
+        idx = rays.indices(cfg.rays_per_step, self.generator)
+        origins, dirs, target = rays.origins[idx], rays.dirs[idx], rays.rgb[idx]
         out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
                                 self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
-        loss = F.mse_loss(out["rgb"], target)
+        err = out["rgb"] - target
+        mse = err.detach().pow(2).mean().item()
+        per_ray = (err.pow(2) if cfg.appearance_loss == "mse" else err.abs()).mean(-1)
+        if rays.weight is not None:
+            w = rays.weight[idx]
+            appearance = (w * per_ray).sum() / w.sum().clamp(min=1e-8)
+        else:
+            appearance = per_ray.mean()
+        loss = beta * appearance
+        geometry = 0.0
+        if rays.depth is not None and alpha > 0:
+            c = rays.depth_confidence[idx]
+            if c.sum() > 0:
+                # rendered distance (opacity-weighted, so an empty ray is pulled to the surface too)
+                geo = (c * (out["depth"] - rays.depth[idx]).abs()).sum() / c.sum() / self.extent
+                loss = loss + alpha * geo
+                geometry = geo.item()
         if self.step == 0:
-            self.initial_loss = loss.item()  # the ablation's "loss at step 0", with or without init
+            self.initial_loss = mse  # the ablation's "loss at step 0" (photometric MSE), with or without init
         self.optimizer.zero_grad(set_to_none=False)
         loss.backward()
         r = self.field.resolution
-        tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, cfg.tv_density, self.generator)
-        tv += add_tv_grad(self.field.colour, r, cfg.tv_voxels, cfg.tv_colour, self.generator)
+        tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, gamma * cfg.tv_density, self.generator)
+        tv += add_tv_grad(self.field.colour, r, cfg.tv_voxels, gamma * cfg.tv_colour, self.generator)
         self.optimizer.step()
         self.step += 1
         if self.step >= cfg.occupancy_warmup and self.step % cfg.occupancy_every == 0:
             self.update_occupancy()
-        return {"loss": loss.item(), "tv": tv, "psnr": -10 * math.log10(max(loss.item(), 1e-10)), "resolution": r,
+        return {"loss": loss.item() + tv, "appearance": appearance.item(), "geometry": geometry, "tv": tv,
+                "psnr": -10 * math.log10(max(mse, 1e-10)), "resolution": r,
                 "samples_per_ray": out["samples_per_ray"], "occupied": self.occupancy.fraction, "lr": lr}
 
     def state_dict(self) -> dict:
         """Everything but the field itself that a resumed run needs."""
-        return {"step": self.step, "elapsed": self.elapsed, "stage": self.stage,
+        return {"step": self.step, "elapsed": self.elapsed, "stage": self.stage, "tail_end": self.tail_end,
                 "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
                 "envmap": None if self.envmap is None else self.envmap.state_dict()}
 
@@ -231,6 +397,7 @@ class Trainer:
         self.optimizer = self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
         self.step, self.elapsed, self.stage = state["step"], state["elapsed"], state["stage"]
+        self.tail_end = state.get("tail_end")
         self.generator.set_state(state["generator"])
 
     def render_frame(self, i: int) -> np.ndarray:
