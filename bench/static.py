@@ -1,16 +1,23 @@
 """Static sparse-input reconstruction benchmark (issue 4): PSNR / SSIM within a wall-clock budget.
 
-    .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego] [--priors both]
+    .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego,dtu,fern] [--priors both]
 
-Protocols (shared/data/README.md): Blender lego trains on train frames 0:100:5 (20 views) and is
-evaluated on every 8th test frame. Priors "on" triangulates SfM points on the training views with
-the poses held fixed (vitrina.capture.triangulate_known_poses) and initialises the field from them;
-"off" starts from an empty, fully occupied grid. Prints a table and writes bench/results/static.json.
+Protocols (shared/data/README.md):
+- lego: Blender lego, train frames 0:100:5 (20 views), every 8th test frame, whole image;
+- dtu: DTU scan65 at 400x300, 20 views spread over the 49, evaluated on the other 29 inside the mask;
+- fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test).
+Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
+poses fixed, outlier filter + Poisson surface -> dense initialisation and depth prior (L_geo), and
+semantic weights where the data has masks (DTU). "off" = an empty, fully occupied start, no L_geo,
+uniform L_app. Every ~``--probe-seconds`` of training, two held-out views are scored (not counted as
+training time), which gives the "time to reach the priors-off final PSNR" of the ablation.
+Prints a table and writes bench/results/static.json.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import time
@@ -24,51 +31,92 @@ from vitrina.train import TrainConfig, Trainer
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results"
-PROTOCOLS = {"lego": ("blender_lego_400", "0:100:5", 8)}
 
 
-def run(name: str, priors: bool, budget: float) -> dict:
-    folder, views, every = PROTOCOLS[name]
+def lego():
+    scene = datasets.load(DATA / "blender_lego_400")
+    return scene, scene.splits["train"][0:100:5], scene.splits["test"][::8], False
+
+
+def dtu():
+    scene = datasets.load(DATA / "dtu_scan65_800").downscaled(2)
+    train = np.unique(np.linspace(0, len(scene) - 1, 20).round().astype(int))
+    return scene, train, np.setdiff1d(np.arange(len(scene)), train), True
+
+
+def fern():
+    scene = datasets.load(DATA / "llff_fern")  # images_8: 504x378
+    return scene, scene.splits["train"], scene.splits["test"], False
+
+
+PROTOCOLS = {"lego": lego, "dtu": dtu, "fern": fern}
+
+
+def score(trainer, scene, frames, in_mask: bool) -> tuple[float, float]:
+    ps, ss = [], []
+    for i in frames:
+        image, truth = trainer.render_frame(int(i)), scene.load_image(int(i))
+        mask = scene.load_mask(int(i)) > 0 if in_mask else None
+        ps.append(psnr(image, truth, mask))
+        ss.append(ssim(image * mask[..., None] if in_mask else image, truth * mask[..., None] if in_mask else truth))
+    return float(np.mean(ps)), float(np.mean(ss))
+
+
+def run(name: str, priors: bool, budget: float, probe_seconds: float) -> dict:
     t0 = time.perf_counter()
-    scene = datasets.load(DATA / folder)
-    train = scene.splits["train"][np.arange(len(scene.splits["train"]))[slice(*[int(x) for x in views.split(":")])]]
-    test = scene.splits["test"][::every]
-    n_points = 0
-    if priors:
-        from vitrina.capture import triangulate_known_poses
-
-        sparse = triangulate_known_poses(scene.subset(train))
-        scene.points, scene.point_colors, n_points = sparse.points, sparse.point_colors, len(sparse.points)
-    trainer = Trainer(scene, TrainConfig(budget_minutes=budget, init_from_points=priors), train, log=lambda r: None)
+    scene, train, test, in_mask = PROTOCOLS[name]()
+    if not priors:
+        scene.points = None  # LLFF ships points of all 20 images: "off" must not use them
+    config = TrainConfig(budget_minutes=budget, points="triangulate") if priors else TrainConfig(
+        budget_minutes=budget, init_from_points=False, depth_prior=False, semantic_weights=None)
+    trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
-    fit = trainer.fit()
-    scores = [(psnr(trainer.render_frame(i), scene.load_image(i)), ssim(trainer.render_frame(i), scene.load_image(i)))
-              for i in test]
-    return {"dataset": name, "views": len(train), "priors": "on" if priors else "off", "points": n_points,
-            "psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores])),
-            "train_s": round(fit["seconds"], 1), "steps": fit["steps"], "load_s": round(load_s, 1),
-            "loss_step0": trainer.initial_loss, "initialised": trainer.initialised_from_points,
+    probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
+    last = [0.0]
+
+    def probe(record):
+        if record["time"] - last[0] >= probe_seconds:
+            last[0] = record["time"]
+            probes.append((record["time"], score(trainer, scene, probe_frames, in_mask)[0]))
+
+    fit = trainer.fit(on_log=probe)
+    final_psnr, final_ssim = score(trainer, scene, test, in_mask)
+    probes.append((round(fit["seconds"], 1), score(trainer, scene, probe_frames, in_mask)[0]))
+    return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
+            "notes": trainer.notes, "psnr": final_psnr, "ssim": final_ssim, "train_s": round(fit["seconds"], 1),
+            "steps": fit["steps"], "converged_at": fit["converged_at"], "load_s": round(load_s, 1),
+            "loss_step0": trainer.initial_loss, "probes": probes,
             "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
-            "history": trainer.history}
+            "load_avg_end": os.getloadavg()}
+
+
+def time_to_reach(probes, target: float) -> float | None:
+    """Training seconds at the first probe at or above ``target`` PSNR (probes are on 2 views)."""
+    return next((t for t, p in probes if p >= target), None)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budget-minutes", type=float, default=10.0)
-    parser.add_argument("--datasets", default="lego", help="comma list of: " + ", ".join(PROTOCOLS))
+    parser.add_argument("--datasets", default="lego,dtu,fern", help="comma list of: " + ", ".join(PROTOCOLS))
     parser.add_argument("--priors", choices=["on", "off", "both"], default="both")
+    parser.add_argument("--probe-seconds", type=float, default=30.0)
     args = parser.parse_args()
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            rows.append(run(name, priors, args.budget_minutes))
+            rows.append(run(name, priors, args.budget_minutes, args.probe_seconds))
             r = rows[-1]
-            print(f"{r['dataset']:6} views {r['views']:3} priors {r['priors']:3} points {r['points']:5}  "
-                  f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
-                  f"loss@0 {r['loss_step0']:.4f}  RSS {r['peak_rss_gb']} GB", flush=True)
+            off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
+            reach = time_to_reach(r["probes"], off["probes"][-1][1]) if off and r is not off else None
+            r["time_to_off_final_s"] = reach
+            print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3}  PSNR {r['psnr']:6.2f}  "
+                  f"SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
+                  f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
+                  f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
     RESULTS.mkdir(exist_ok=True)
-    out = {"machine": platform.processor() or platform.machine(), "cores": __import__("os").cpu_count(),
-           "load_avg": __import__("os").getloadavg(), "rows": rows}
+    out = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "load_avg": os.getloadavg(),
+           "budget_minutes": args.budget_minutes, "rows": rows}
     (RESULTS / "static.json").write_text(json.dumps(out, indent=1))
     print(f"wrote {RESULTS / 'static.json'}")
 

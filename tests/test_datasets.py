@@ -199,3 +199,15 @@ def test_unknown_and_missing_paths_give_one_line_errors(tmp_path):
     (tmp_path / "transforms.json").write_text("{not json")
     with pytest.raises(DatasetError, match="not valid JSON"):
         datasets.load(tmp_path)
+
+
+def test_downscaled_scene_averages_pixels_and_scales_cameras(data_dir):
+    scene = datasets.load(data_dir / "dtu_scan65_800")
+    small = scene.subset([0, 7]).downscaled(2)
+    assert (small.cameras.width[0], small.cameras.height[0]) == (400, 300)
+    big, half = scene.load_image(7), small.load_image(1)
+    blocks = big.reshape(300, 2, 400, 2, 3).mean((1, 3))
+    assert np.abs(half - blocks).max() < 1e-5  # box filter = the mean of each 2x2 block
+    centre = np.zeros((1, 3))
+    assert np.allclose(small.cameras.project(centre, 1)[0], scene.cameras.project(centre, 7)[0] / 2, atol=1e-6)
+    assert set(np.unique(small.load_mask(1))) <= {0, 2} and small.frame_names() == ["000000", "000007"]

@@ -150,7 +150,37 @@ class Scene:
                      times=pick(self.times), points=self.points, point_colors=self.point_colors,
                      splits={k: v for k, v in splits.items() if len(v)}, scene_box=self.scene_box.copy(),
                      background=self.background.copy(), format=self.format, root=self.root,
-                     metadata=dict(self.metadata))
+                     metadata=dict(self.metadata) | ({"frame_names": [self.frame_names()[k] for k in idx]}
+                                                     if "frame_names" in self.metadata else {}))
+
+    def downscaled(self, factor: int) -> "Scene":
+        """The scene with images (area-averaged), masks and depth (nearest) ``factor`` times smaller,
+        held in memory; cameras scaled to match. Sizes must divide by ``factor``."""
+        if factor == 1:
+            return self
+        w, h = int(self.cameras.width[0]), int(self.cameras.height[0])
+        if w % factor or h % factor or (self.cameras.width != w).any() or (self.cameras.height != h).any():
+            raise DatasetError(f"cannot downscale {w}x{h} images by {factor}: sizes must be equal and divisible")
+        size = (w // factor, h // factor)
+
+        def shrink(array: np.ndarray, resample) -> np.ndarray:
+            if array.ndim == 2:
+                return np.asarray(Image.fromarray(array).resize(size, resample))
+            return np.stack([shrink(array[..., c], resample) for c in range(array.shape[-1])], -1)
+
+        images = np.stack([shrink(self.load_rgba(i).astype(np.float32), Image.Resampling.BOX) for i in range(len(self))])
+        masks = depths = None
+        if self.has_masks:
+            masks = np.stack([shrink(self.load_mask(i) if self.load_mask(i) is not None else np.zeros((h, w), np.uint8),
+                                     Image.Resampling.NEAREST) for i in range(len(self))])
+        if self.has_depth:
+            depths = np.stack([shrink(d if (d := self.load_depth(i)) is not None else np.zeros((h, w), np.float32),
+                                      Image.Resampling.NEAREST) for i in range(len(self))])
+        return Scene(cameras=self.cameras.scaled(1.0 / factor), images=images, masks=masks, mask_encoding="labels",
+                     mask_classes=dict(self.mask_classes), depths=depths, times=self.times, points=self.points,
+                     point_colors=self.point_colors, splits=dict(self.splits), scene_box=self.scene_box.copy(),
+                     background=self.background.copy(), format=self.format, root=self.root,
+                     metadata=dict(self.metadata) | {"downscaled": factor, "frame_names": self.frame_names()})
 
     def split(self, name: str) -> "Scene":
         """The frames of one named split as a scene of their own."""
@@ -166,6 +196,8 @@ class Scene:
         The image file's stem; where stems repeat (Blender's ``train/r_0`` and ``test/r_0``) the
         parent folder is prefixed (``train_r_0``).
         """
+        if len(self.metadata.get("frame_names", ())) == len(self):  # in-memory copies keep their source's
+            return list(self.metadata["frame_names"])
         if self.image_paths is None:
             return [f"frame_{i:05d}" for i in range(len(self))]
         stems = [p.stem for p in self.image_paths]

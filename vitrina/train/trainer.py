@@ -40,7 +40,7 @@ from vitrina.train.rays import build_ray_bank
 
 @dataclass
 class TrainConfig:
-    budget_minutes: float = 10.0  # wall-clock training time (data loading not included)
+    budget_minutes: float = 10.0  # wall-clock training time (data loading, logging and checkpoints not included)
     max_steps: int = 100_000  # the other budget; schedules run on whichever is used up first
     rays_per_step: int = 4096
     # (fraction of the budget, grid resolution): coarse-to-fine growth
@@ -301,11 +301,15 @@ class Trainer:
                     record |= {"step": self.step, "time": round(time.perf_counter() - start, 2), "progress": progress,
                                "converged": self.tail_end is not None}
                     self.history.append(record)
+                    paused = time.perf_counter()  # callbacks (logging, probes, checkpoints) are not training time
                     self.log(record)
                     if on_log:
                         on_log(record)
+                    start += time.perf_counter() - paused
                 if on_checkpoint and checkpoint_every and self.step % checkpoint_every == 0:
+                    paused = time.perf_counter()
                     on_checkpoint(self)
+                    start += time.perf_counter() - paused
         except KeyboardInterrupt:
             self.elapsed = time.perf_counter() - start
             if on_checkpoint:
