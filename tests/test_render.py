@@ -63,8 +63,13 @@ def test_composite_matches_reference_values_and_gradients():
     assert fast["opacity"].max() > 0.9  # the test exercises saturated rays too
 
 
-@pytest.mark.parametrize("sh_degree", [0, 1])
-def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree):
+@pytest.mark.parametrize("sh_degree,saved_samples", [(0, 128), (1, 128), (1, 6)])
+def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree, saved_samples, monkeypatch):
+    """saved_samples 6: most rays have more samples than recorded, so both backward paths (replay of
+    the recorded samples, and re-marching) are held to the reference."""
+    import vitrina.render.fused
+
+    monkeypatch.setattr(vitrina.render.fused, "SAVED_SAMPLES", saved_samples)
     torch.manual_seed(0)
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
     field = GridField(GridFieldConfig(resolution=24, sh_degree=sh_degree), box)

@@ -1,6 +1,7 @@
 """The fast path of :func:`vitrina.render.render_rays` for :class:`~vitrina.fields.grid.GridField`:
 one Numba kernel marches each ray through the grid (occupancy skipping, trilinear lookups,
-compositing, early termination) and a second one re-marches it to accumulate exact gradients.
+compositing, early termination, recording its samples) and a second one replays them (re-marching
+rays with more samples than were recorded) to accumulate exact gradients.
 
 Why hand-written: the PyTorch path materialises every sample, corner index and weight as tensors and
 its backward is a scattered ``index_add`` (~90 ns a row here); fused per-ray loops touch each sample
@@ -24,6 +25,9 @@ from vitrina.fields.grid import SH_C0, SH_C1
 from vitrina.render.sampling import OccupancyGrid, ray_box
 
 N_OUT = 5  # rgb, depth, opacity
+# samples per ray the forward records for the backward (36 bytes each; a 4096-ray batch: 19 MB);
+# rays with more are re-marched
+SAVED_SAMPLES = 128
 SH_RATIO = SH_C1 / SH_C0
 
 
@@ -69,8 +73,11 @@ def _basis(dx, dy, dz, degree, basis):
 
 @njit(fastmath=True, cache=True)
 def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og,
-           step, shift, thr, bg, out, grad_out, grad_density, grad_colour, backward):
-    """Forward (``backward=False``: writes ``out[ray]``) or backward (accumulates gradients) of one ray."""
+           step, shift, thr, bg, out, grad_out, grad_density, grad_colour, backward, saved_base, saved):
+    """Forward (``backward=False``: writes ``out[ray]``) or backward (accumulates gradients) of one ray.
+
+    The forward also records its first ``saved.shape[1]`` samples (corner index; fx, fy, fz, raw
+    density, rgb, t) so that the backward can replay them (:func:`_replay`) instead of re-marching."""
     corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
@@ -112,6 +119,11 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
             for j in range(ncoef):
                 logit += basis[j] * coef[ch * ncoef + j]
             rgb[ch] = 1.0 / (1.0 + math.exp(-logit))
+        if not backward and count < saved.shape[1]:
+            saved_base[ray, count] = base
+            rec = saved[ray, count]
+            rec[0], rec[1], rec[2], rec[3] = fx, fy, fz, x
+            rec[4], rec[5], rec[6], rec[7] = rgb[0], rgb[1], rgb[2], t
         alpha = 1.0 - math.exp(-sigma * step)
         weight = trans * alpha
         trans_next = trans * (1.0 - alpha)
@@ -122,24 +134,8 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
         acc[3] += weight * t
         acc[4] += weight
         if backward:
-            gr = grad_out[ray]
-            total = out[ray]
-            # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
-            gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
-            grest = 0.0
-            for j in range(N_OUT):
-                grest += gr[j] * (total[j] - acc[j])
-            d_sigma = step * (trans_next * gv - grest)
-            d_raw = d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
-            for c in range(8):
-                idx = base + corner_off[c]
-                grad_density[idx] += w[c] * d_raw
-            for ch in range(3):
-                d_logit = gr[ch] * weight * rgb[ch] * (1.0 - rgb[ch])
-                for j in range(ncoef):
-                    d_coef = d_logit * basis[j]
-                    for c in range(8):
-                        grad_colour[base + corner_off[c], ch * ncoef + j] += w[c] * d_coef
+            _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, base, corner_off,
+                        basis, ncoef, grad_density, grad_colour)
         trans = trans_next
     if not backward:
         for ch in range(3):
@@ -149,27 +145,86 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
     return count
 
 
+@njit(inline="always", fastmath=True, cache=True)
+def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, base, corner_off, basis, ncoef,
+                grad_density, grad_colour):
+    """Add one sample's share of the gradient (``acc``: outputs composited up to and including it)."""
+    # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
+    gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
+    grest = 0.0
+    for j in range(N_OUT):
+        grest += gr[j] * (total[j] - acc[j])
+    d_sigma = step * (trans_next * gv - grest)
+    d_raw = d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
+    for c in range(8):
+        grad_density[base + corner_off[c]] += w[c] * d_raw
+    for ch in range(3):
+        d_logit = gr[ch] * weight * rgb[ch] * (1.0 - rgb[ch])
+        for j in range(ncoef):
+            d_coef = d_logit * basis[j]
+            for c in range(8):
+                grad_colour[base + corner_off[c], ch * ncoef + j] += w[c] * d_coef
+
+
+@njit(fastmath=True, cache=True)
+def _replay(ray, dirs, r, degree, step, out, grad_out, grad_density, grad_colour, count, saved_base, saved):
+    """The backward of one ray from the samples its forward recorded: the same arithmetic as
+    :func:`_march` without the march (empty-space steps, occupancy tests, 32 gathers per sample)."""
+    corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    w = np.empty(8, np.float32)
+    basis = np.empty(4, np.float32)
+    ncoef = (degree + 1) * (degree + 1)
+    rgb = np.empty(3, np.float32)
+    _basis(dirs[ray, 0], dirs[ray, 1], dirs[ray, 2], degree, basis)
+    trans = 1.0
+    acc = np.zeros(N_OUT, np.float32)
+    for k in range(count):
+        rec = saved[ray, k]
+        base, x, t = saved_base[ray, k], rec[3], rec[7]
+        _weights(rec[0], rec[1], rec[2], w)
+        rgb[0], rgb[1], rgb[2] = rec[4], rec[5], rec[6]
+        sigma = x if x > 20.0 else math.log1p(math.exp(x))
+        alpha = 1.0 - math.exp(-sigma * step)
+        weight = trans * alpha
+        trans_next = trans * (1.0 - alpha)
+        acc[0] += weight * rgb[0]
+        acc[1] += weight * rgb[1]
+        acc[2] += weight * rgb[2]
+        acc[3] += weight * t
+        acc[4] += weight
+        _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, base, corner_off, basis,
+                    ncoef, grad_density, grad_colour)
+        trans = trans_next
+
+
 @njit(parallel=True, cache=True)
 def _forward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og, step,
-             shift, thr, bg, out, counts):
+             shift, thr, bg, out, counts, saved_base, saved):
     dummy_g = np.zeros((1, N_OUT), np.float32)
     dummy_d = np.zeros(1, np.float32)
     dummy_c = np.zeros((1, 1), np.float32)
     for ray in prange(origins.shape[0]):
         counts[ray] = _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin,
-                             bsize, occ, og, step, shift, thr, bg, out, dummy_g, dummy_d, dummy_c, False)
+                             bsize, occ, og, step, shift, thr, bg, out, dummy_g, dummy_d, dummy_c, False,
+                             saved_base, saved)
 
 
 @njit(parallel=True, cache=True)
 def _backward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og, step,
-              shift, thr, bg, out, grad_out, grad_density, grad_colour):
-    """Rays split into one contiguous chunk per buffer; each chunk accumulates into its own buffer."""
+              shift, thr, bg, out, grad_out, grad_density, grad_colour, counts, saved_base, saved):
+    """Rays split into one contiguous chunk per buffer; each chunk accumulates into its own buffer.
+    A ray whose samples were all recorded is replayed, a longer one re-marched."""
     n_chunks = grad_density.shape[0]
     n = origins.shape[0]
     for chunk in prange(n_chunks):
         for ray in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
-            _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og,
-                   step, shift, thr, bg, out, grad_out, grad_density[chunk], grad_colour[chunk], True)
+            if counts[ray] <= saved.shape[1]:
+                _replay(ray, dirs, r, degree, step, out, grad_out, grad_density[chunk], grad_colour[chunk],
+                        counts[ray], saved_base, saved)
+            else:
+                _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ,
+                       og, step, shift, thr, bg, out, grad_out, grad_density[chunk], grad_colour[chunk], True,
+                       saved_base, saved)
 
 
 class _FusedRender(torch.autograd.Function):
@@ -180,8 +235,10 @@ class _FusedRender(torch.autograd.Function):
         n = args["origins"].shape[0]
         out, counts = np.zeros((n, N_OUT), np.float32), np.zeros(n, np.int64)
         bg = np.ascontiguousarray(background.detach().numpy(), dtype=np.float32)
-        _forward(*_kernel_args(args, density, colour), bg, out, counts)
-        ctx.args, ctx.out, ctx.bg = args, out, bg
+        capacity = args["capacity"]  # samples recorded per ray for the backward (0 when no gradient is wanted)
+        saved_base, saved = np.empty((n, capacity), np.int64), np.empty((n, capacity, 8), np.float32)
+        _forward(*_kernel_args(args, density, colour), bg, out, counts, saved_base, saved)
+        ctx.args, ctx.out, ctx.bg, ctx.counts, ctx.saved = args, out, bg, counts, (saved_base, saved)
         ctx.save_for_backward(density, colour)
         counts = torch.from_numpy(counts)
         ctx.mark_non_differentiable(counts)
@@ -194,7 +251,8 @@ class _FusedRender(torch.autograd.Function):
         grad_d = np.zeros((n_chunks, density.shape[0]), np.float32)
         grad_c = np.zeros((n_chunks,) + tuple(colour.shape), np.float32)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
-        _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c)
+        _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c, ctx.counts,
+                  *ctx.saved)
         for k in range(1, n_chunks):  # in place: numpy's sum(0) over huge arrays is 5-20x slower here
             grad_d[0] += grad_d[k]
             grad_c[0] += grad_c[k]
@@ -229,6 +287,8 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         "bmin": box[0], "bsize": box[1] - box[0], "occ": occ.occupied.reshape(-1).numpy(),
         "g": occ.resolution, "step": float(step), "shift": float(field.config.density_shift),
         "thr": float(early_stop),
+        "capacity": SAVED_SAMPLES if torch.is_grad_enabled() and (field.density.requires_grad or
+                                                                   field.colour.requires_grad) else 0,
     }
     if background is None:
         background = torch.zeros(3)
