@@ -114,7 +114,7 @@ def test_reader_checks_offsets_ranges_and_consistency():
         (lambda d: level.update(brick_size=6), "power of two"),
         (lambda d: d["objects"][0].update(lod_bands=[[2.2, 1.8], [4.8, 5.2]]), "increasing"),
         (lambda d: d["scene"].update(box=[[0, 0, 0], [0, 1, 1]]), "min < max"),
-        (lambda d: d["objects"][0].update(kind="dynamic"), "no static object"),
+        (lambda d: d["objects"][0].update(kind="particles"), "no static object"),
     ]
     for mutate, expected in cases:
         mutated = json.loads(json.dumps(doc))
@@ -133,9 +133,9 @@ def test_reader_checks_offsets_ranges_and_consistency():
 def test_unknown_objects_are_skipped_not_refused():
     data = asset_bytes(random_asset())
     doc = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
-    doc["objects"].append({"name": "watch", "kind": "dynamic", "time_range": [0, 1]})
+    doc["objects"].append({"name": "smoke", "kind": "particles", "time_range": [0, 1]})
     asset = parse_asset(repack(doc, data))
-    assert asset.skipped_objects == ["watch (dynamic)"]
+    assert asset.skipped_objects == ["smoke (particles)"]
 
 
 def test_fuzzed_files_never_crash_or_hang():

@@ -24,13 +24,6 @@ def test_help_lists_every_verb_with_a_description():
     assert list(VERBS) == DESIGN_VERBS
 
 
-@pytest.mark.parametrize("verb", [v for v, (_, issue) in VERBS.items() if issue is not None])
-def test_unbuilt_verbs_say_so_and_exit_2(verb, capsys):
-    assert main([verb, "anything"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "not built yet" in err
-
-
 EXPECTED = {  # dataset -> (format, frames, splits, one intrinsic)
     "blender_lego_400": ("blender", 300, {"train": 100, "test": 200}, ("fx", 555.555516)),
     "dnerf_collision": ("dnerf", 150, {"train": 108, "val": 21, "test": 21}, ("cx", 400.0)),
@@ -63,3 +56,13 @@ def test_info_table_and_bad_path(data_dir, tmp_path):
     assert bad.returncode == 1
     assert bad.stderr.strip().count("\n") == 0 and "does not exist" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_prior_switches_map_to_the_training_config():
+    from vitrina.cli import _prior_switches
+
+    assert _prior_switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True}
+    assert _prior_switches("none") == {"init_from_points": False, "geometry_prior": False, "depth_prior": False,
+                                       "semantic_weights": None}
+    assert _prior_switches("init, semantic") == {"init_from_points": True, "geometry_prior": False,
+                                                 "depth_prior": False}

@@ -71,3 +71,9 @@ def test_dense_points_lie_on_the_surface(synth, prior_and_outliers):
 
 def test_too_few_points_give_no_prior():
     assert build_geometry_prior(np.random.default_rng(0).normal(size=(20, 3)), None) is None
+
+
+def test_a_flat_cloud_gives_no_prior_rather_than_an_error():
+    flat = np.random.default_rng(1).uniform(-1, 1, size=(400, 3)) * [1, 1, 0]  # qhull cannot orient a plane
+    prior = build_geometry_prior(flat, None)
+    assert prior is None or len(prior.triangles) > 0

@@ -84,6 +84,46 @@ class StaticObject:
 
 
 @dataclass
+class Deformation:
+    """A dynamic object's motion as per-keyframe displacement grids, linear in time (chosen over
+    evaluating the MLP per sample by measured cost: bench/dynamic.py). Object units throughout.
+
+    ``displacement: (K, DX, DY, DZ, 3)`` uint8, vertex (i, j, k) at ``box[0] + (i, j, k) / (dims - 1) *
+    (box[1] - box[0])``, decoded per axis ``min + q / 255 * (max - min)``. ``region: (GX, GY, GZ)`` uint8
+    cells over ``region_box`` (1: Δ applies, the object exists there; 0: it does not). ``gain: (K, 3)``
+    colour multipliers per keyframe, or None.
+    """
+
+    box: tuple[tuple[float, float, float], tuple[float, float, float]]
+    displacement: np.ndarray
+    displacement_min: tuple[float, float, float]
+    displacement_max: tuple[float, float, float]
+    region_box: tuple[tuple[float, float, float], tuple[float, float, float]]
+    region: np.ndarray
+    gain: np.ndarray | None = None
+
+    @property
+    def keyframes(self) -> int:
+        return int(self.displacement.shape[0])
+
+
+@dataclass
+class DynamicObject:
+    """A moving product: its canonical field (LOD levels as a static object's, over ``box``), its
+    deformation, and how it plays: normalised clip time ``u = frac(seconds * loop_hz)`` maps to
+    keyframe ``u * (K - 1)``; ``time_range`` is the clip's span in seconds (informative)."""
+
+    levels: list[QuantizedLevel]
+    lod_bands: list[tuple[float, float]]
+    box: tuple[tuple[float, float, float], tuple[float, float, float]]  # canonical box, object units
+    deformation: Deformation
+    time_range: tuple[float, float] = (0.0, 1.0)
+    loop_hz: float = 1.0
+    name: str = "product"
+    transform: tuple[float, ...] = IDENTITY  # object -> world, 4x4 row-major (a similarity)
+
+
+@dataclass
 class Asset:
     box: tuple[tuple[float, float, float], tuple[float, float, float]]  # scene box, world units
     background: tuple[float, float, float]
@@ -91,6 +131,7 @@ class Asset:
     lod: dict = field(default_factory=dict)  # how the bands were derived (eq. 6-9 constants)
     bake: dict = field(default_factory=dict)  # the bake report (settings, statistics); informative only
     skipped_objects: list[str] = field(default_factory=list)  # objects of kinds this reader does not know
+    dynamic: list[DynamicObject] = field(default_factory=list)
 
 
 # ---- writing --------------------------------------------------------------------------------------------
@@ -113,6 +154,27 @@ def _level_json(level: QuantizedLevel, views: list[bytes]) -> dict:
     }
 
 
+def _box_json(box) -> list:
+    return [[float(v) for v in corner] for corner in box]
+
+
+def _dynamic_json(obj: DynamicObject, views: list[bytes]) -> dict:
+    d = obj.deformation
+    levels = [_level_json(level, views) for level in obj.levels]
+    views.append(np.ascontiguousarray(d.displacement, np.uint8).tobytes())
+    views.append(np.ascontiguousarray(d.region, np.uint8).tobytes())
+    return {"name": obj.name, "kind": "dynamic", "transform": [float(v) for v in obj.transform],
+            "box": _box_json(obj.box), "lod_bands": [[float(a), float(b)] for a, b in obj.lod_bands],
+            "levels": levels, "time_range": [float(v) for v in obj.time_range], "loop_hz": float(obj.loop_hz),
+            "deformation": {"type": "displacement_grids", "keyframes": d.keyframes, "box": _box_json(d.box),
+                            "dims": [int(v) for v in d.displacement.shape[1:4]], "displacement": len(views) - 2,
+                            "displacement_min": [float(v) for v in d.displacement_min],
+                            "displacement_max": [float(v) for v in d.displacement_max],
+                            "region_box": _box_json(d.region_box), "region_dims": [int(v) for v in d.region.shape],
+                            "region": len(views) - 1,
+                            "gain": None if d.gain is None else [[float(v) for v in g] for g in d.gain]}}
+
+
 def _pad(n: int) -> int:
     return (-n) % ALIGN
 
@@ -126,6 +188,7 @@ def asset_bytes(asset: Asset) -> bytes:
     obj = {"name": static.name, "kind": "static", "transform": [float(v) for v in static.transform],
            "lod_bands": [[float(a), float(b)] for a, b in static.lod_bands],
            "levels": [_level_json(level, blobs) for level in static.levels]}
+    objects = [obj] + [_dynamic_json(d, blobs) for d in asset.dynamic]
     views, offset = [], 0
     for blob in blobs:
         views.append({"offset": offset, "length": len(blob)})
@@ -133,7 +196,7 @@ def asset_bytes(asset: Asset) -> bytes:
     doc = {"asset": {"format": "vitrina", "version": VERSION, "generator": f"vitrina {__version__}"},
            "scene": {"box": [[float(v) for v in corner] for corner in asset.box],
                      "background": [float(v) for v in asset.background]},
-           "lod": asset.lod, "views": views, "objects": [obj], "bake": asset.bake}
+           "lod": asset.lod, "views": views, "objects": objects, "bake": asset.bake}
     text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * ((-(_HEADER.size + 2 * _CHUNK.size + len(text))) % ALIGN)
     binary = b"".join(blob + b"\x00" * _pad(len(blob)) for blob in blobs)
@@ -278,6 +341,48 @@ def _static(d, binary: memoryview, views: list, box: np.ndarray, where: str) -> 
     return StaticObject(levels, bands, name, transform)
 
 
+MAX_KEYFRAMES = 256
+MAX_DEFORMATION_DIM = 256
+
+
+def _box(value, where: str) -> np.ndarray:
+    corners = _list(value, 2, where)
+    box = np.array([_vec(c, 3, f"{where}[{i}]") for i, c in enumerate(corners)])
+    if np.any(box[1] <= box[0]):
+        raise _Bad(f"{where} must have min < max on every axis")
+    return box
+
+
+def _dynamic(d, binary: memoryview, views: list, where: str) -> DynamicObject:
+    box = _box(_key(d, "box", where), f"{where}.box")
+    canonical = _static(d, binary, views, box, where)  # the same levels, transform and bands as a static object
+    time_range = _vec(_key(d, "time_range", where), 2, f"{where}.time_range")
+    if time_range[1] <= time_range[0]:
+        raise _Bad(f"{where}.time_range must be increasing")
+    loop_hz = _num(_key(d, "loop_hz", where), f"{where}.loop_hz", 1e-6, 1e3)
+    w = f"{where}.deformation"
+    deform = _obj(_key(d, "deformation", where), w)
+    g = lambda key: _key(deform, key, w)  # noqa: E731
+    if g("type") != "displacement_grids":
+        raise _Bad(f"{w}.type must be 'displacement_grids'")
+    k = _int(g("keyframes"), f"{w}.keyframes", 1, MAX_KEYFRAMES)
+    dims = _ints(g("dims"), 3, f"{w}.dims", 2, MAX_DEFORMATION_DIM)
+    region_dims = _ints(g("region_dims"), 3, f"{w}.region_dims", 1, MAX_DEFORMATION_DIM)
+    dmin, dmax = _vec(g("displacement_min"), 3, f"{w}.displacement_min"), _vec(g("displacement_max"), 3, f"{w}.displacement_max")
+    if any(a > b for a, b in zip(dmin, dmax)):
+        raise _Bad(f"{w}: a displacement minimum exceeds its maximum")
+    displacement = _array(binary, views, g("displacement"), "u1", (k, *dims, 3), f"{w}.displacement")
+    region = _array(binary, views, g("region"), "u1", region_dims, f"{w}.region")
+    gain = g("gain")
+    if gain is not None:
+        gain = np.array([_vec(v, 3, f"{w}.gain[{i}]", 0.0, 16.0) for i, v in enumerate(_list(gain, k, f"{w}.gain"))],
+                        np.float32)
+    deformation = Deformation(tuple(map(tuple, _box(g("box"), f"{w}.box"))), displacement, dmin, dmax,
+                              tuple(map(tuple, _box(g("region_box"), f"{w}.region_box"))), region, gain)
+    return DynamicObject(canonical.levels, canonical.lod_bands, tuple(map(tuple, box)), deformation, time_range,
+                         loop_hz, canonical.name, canonical.transform)
+
+
 def parse_asset(data: bytes, source: str = "asset") -> Asset:
     """Validate and decode the bytes of a ``.vitrina`` file. Arrays are read-only views into ``data``."""
     try:
@@ -343,10 +448,13 @@ def _parse(data: memoryview) -> Asset:
     objects = _key(doc, "objects", "JSON")
     if not isinstance(objects, list):
         raise _Bad("objects must be a list")
-    static, skipped = None, []
+    static, skipped, dynamic = None, [], []
     for i, o in enumerate(objects):
         o = _obj(o, f"objects[{i}]")
         kind = _key(o, "kind", f"objects[{i}]")
+        if kind == "dynamic":
+            dynamic.append(_dynamic(o, binary, views, f"objects[{i}]"))
+            continue
         if kind != "static":
             skipped.append(f"{o.get('name', i)} ({kind})")  # a later format minor's object: not drawn here
             continue
@@ -358,7 +466,7 @@ def _parse(data: memoryview) -> Asset:
     lod, bake = doc.get("lod", {}), doc.get("bake", {})
     if not isinstance(lod, dict) or not isinstance(bake, dict):
         raise _Bad("lod and bake must be JSON objects")
-    return Asset((tuple(box[0]), tuple(box[1])), background, static, lod, bake, skipped)
+    return Asset((tuple(box[0]), tuple(box[1])), background, static, lod, bake, skipped, dynamic)
 
 
 def read_asset(path: Path) -> Asset:

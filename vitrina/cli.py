@@ -11,20 +11,20 @@ from pathlib import Path
 
 from vitrina.errors import VitrinaError
 
-# Verb -> (one-line description, issue that builds it, or None once it exists).
+# Verb -> one-line description (the order of `vitrina --help`).
 VERBS = {
-    "process": ("photos or a video -> a posed, normalised scene/ (COLMAP SfM via pycolmap)", None),
-    "segment": ("product / stand / background label maps for a scene", None),
-    "train": ("optimise a radiance field on a scene (static, or --dynamic)", None),
-    "compose": ("place a dynamic object in a static scene from 4+ marker points", 8),
-    "bake": ("bake a trained run into a compact .vitrina asset (LOD, pruning, quantization)", None),
-    "render": ("render an asset to images or a video (CPU reference player)", None),
-    "view": ("serve the WebGL2 / WebXR viewer for an asset on 127.0.0.1", 7),
-    "export": ("export an asset or run as a GLB mesh or a PLY point cloud", 9),
-    "eval": ("PSNR / SSIM / LPIPS and timings of a run or asset on held-out views", None),
-    "run": ("the whole chain: process -> segment -> train -> bake -> report", 9),
-    "demo": ("the whole chain on the built-in synthetic product scene, then the viewer", 9),
-    "info": ("what a dataset holds: format, splits, resolution, intrinsics, extras", None),
+    "process": "photos or a video -> a posed, normalised scene/ (COLMAP SfM via pycolmap)",
+    "segment": "product / stand / background label maps for a scene",
+    "train": "optimise a radiance field on a scene (static, or --dynamic)",
+    "compose": "place a dynamic object in a static scene from 4+ marker points",
+    "bake": "bake a trained run into a compact .vitrina asset (LOD, pruning, quantization)",
+    "render": "render an asset to images or a video (CPU reference player)",
+    "view": "serve the WebGL2 / WebXR viewer for an asset on 127.0.0.1",
+    "export": "export an asset or run as a GLB mesh or a PLY point cloud",
+    "eval": "PSNR / SSIM / LPIPS and timings of a run or asset on held-out views",
+    "run": "the whole chain: process -> segment -> train -> bake -> report",
+    "demo": "the whole chain on the built-in synthetic product scene, then the viewer",
+    "info": "what a dataset holds: format, splits, resolution, intrinsics, extras",
 }
 
 EPILOG = """examples:
@@ -42,11 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"vitrina {__version__}")
     verbs = parser.add_subparsers(dest="verb", metavar="VERB", title="verbs")
-    for name, (summary, issue) in VERBS.items():
-        sub = verbs.add_parser(name, help=summary, description=summary,
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
-        if issue is not None:
-            sub.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    for name, summary in VERBS.items():
+        verbs.add_parser(name, help=summary, description=summary, formatter_class=argparse.RawDescriptionHelpFormatter)
     info = verbs.choices["info"]
     info.epilog = "example:\n  vitrina info ../shared/data/dtu_scan65_800 --json"
     info.add_argument("path", type=Path, help="a dataset folder or file (any format vitrina reads)")
@@ -81,20 +78,34 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--train-views", help="frames of the train split to use: a slice a:b:c or a list 0,5,10")
     train.add_argument("--holdout-views", help="frames of the train split to hold out and render at the end")
     train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0, help="1: view-dependent colour")
+    train.add_argument("--priors", default="all", metavar="LIST",
+                       help="priors to use: all (default), none, or a comma list of init (start from the points), "
+                            "poisson (densify them), depth (L_geo; needs poisson), semantic (class weights in L_app)")
     train.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     train.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
-    train.add_argument("--dynamic", action="store_true", help="train a deformation field (not built yet: issue #8)")
+    train.add_argument("--dynamic", action="store_true",
+                       help="a clip with per-frame time: canonical grid + deformation field in the dynamic region")
+    train.add_argument("--dynamic-box", metavar="x0,y0,z0,x1,y1,z1",
+                       help="--dynamic: the box the product moves in, scene units (default: from the label maps)")
+    train.add_argument("--deform-everywhere", action="store_true",
+                       help="--dynamic: deformation over the whole scene box (the ablation of the local region)")
+    train.add_argument("--no-time-loss", action="store_true", help="--dynamic: without L_time (ablation)")
+    train.add_argument("--image-scale", type=float, default=1.0,
+                       help="--dynamic: resize images on load, e.g. 0.5 for D-NeRF's 800 px (default 1)")
 
     ev = verbs.choices["eval"]
     ev.epilog = "example:\n  vitrina eval run/ --data ../shared/data/blender_lego_400 --split test --every 8 -o eval/"
-    ev.add_argument("run", type=Path, help="a run folder written by vitrina train")
+    ev.add_argument("run", type=Path, help="a run folder written by vitrina train (static or --dynamic), or a composition")
     ev.add_argument("--data", type=Path, help="dataset to evaluate on (default: the run's own)")
     ev.add_argument("--split", default="test", help="split to render (default: test)")
     ev.add_argument("--every", type=int, default=1, help="render every N-th frame of the split (default 1)")
     ev.add_argument("-o", "--out", type=Path, required=True, help="folder for <frame stem>.png and metrics.json")
     _bake_render_parsers(verbs)
     _segment_parser(verbs)
+    _compose_parser(verbs)
+    _view_parser(verbs)
+    _chain_export_parsers(verbs)
     return parser
 
 
@@ -111,25 +122,98 @@ def _progress_line(record: dict | str) -> None:
 
 def cmd_train(args) -> int:
     if args.dynamic:
-        print("vitrina train --dynamic: not built yet (issue #8)", file=sys.stderr)
-        return 2
+        return _train_dynamic(args)
     from vitrina.fields.grid import GridFieldConfig
     from vitrina.train import TrainConfig
     from vitrina.train.run import train_run
 
     config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps,
-                         field=GridFieldConfig(sh_degree=args.sh_degree))
+                         field=GridFieldConfig(sh_degree=args.sh_degree), **_prior_switches(args.priors))
     summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
                         args.overwrite, args.checkpoint_every, log=_progress_line)
     print(json.dumps({"run": str(args.out)} | summary))
     return 0
 
 
+PRIORS = ("init", "poisson", "depth", "semantic")
+
+
+def _prior_switches(spec: str) -> dict:
+    """``--priors`` -> TrainConfig overrides (the ablation switches of issue 4)."""
+    chosen = set(PRIORS) if spec == "all" else set() if spec == "none" else {p.strip() for p in spec.split(",")}
+    unknown = chosen - set(PRIORS)
+    if unknown:
+        raise VitrinaError(f"--priors {spec}: unknown {', '.join(sorted(unknown))}; use all, none or {','.join(PRIORS)}")
+    switches = {"init_from_points": "init" in chosen, "geometry_prior": "poisson" in chosen,
+                "depth_prior": "depth" in chosen}
+    return switches | ({} if "semantic" in chosen else {"semantic_weights": None})
+
+
+def _parse_box(text: str, flag: str) -> tuple:
+    try:
+        values = [float(v) for v in text.split(",")]
+        assert len(values) == 6
+    except (ValueError, AssertionError):
+        raise VitrinaError(f"{flag} {text}: expected six numbers x0,y0,z0,x1,y1,z1") from None
+    return (tuple(values[:3]), tuple(values[3:]))
+
+
+def _train_dynamic(args) -> int:
+    from vitrina.fields.grid import GridFieldConfig
+    from vitrina.train.dynamic import DynamicTrainConfig, train_dynamic_run
+
+    region = "scene" if args.deform_everywhere else ("box" if args.dynamic_box else "auto")
+    config = DynamicTrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps,
+                                field=GridFieldConfig(sh_degree=args.sh_degree), region=region,
+                                region_box=_parse_box(args.dynamic_box, "--dynamic-box") if args.dynamic_box else None,
+                                time_weight=0.0 if args.no_time_loss else DynamicTrainConfig.time_weight,
+                                image_scale=args.image_scale)
+    summary = train_dynamic_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
+                                args.overwrite, args.checkpoint_every, log=_progress_line)
+    print(json.dumps({"run": str(args.out)} | summary))
+    return 0
+
+
 def cmd_eval(args) -> int:
+    from vitrina.compose import eval_composition, is_composition
+    from vitrina.train.dynamic import eval_dynamic_run, is_dynamic_run
     from vitrina.train.run import eval_run
 
-    result = eval_run(args.run, args.data, args.split, args.every, args.out)
+    evaluate = eval_composition if is_composition(args.run) else eval_dynamic_run if is_dynamic_run(args.run) else eval_run
+    result = evaluate(args.run, args.data, args.split, args.every, args.out)
     print(json.dumps(result))
+    return 0
+
+
+def _compose_parser(verbs) -> None:
+    compose = verbs.choices["compose"]
+    compose.epilog = ("examples:\n  vitrina compose room_run/ watch_run/ --markers markers.json -o composition/\n"
+                      "  vitrina eval composition/ --data clip/ --split test -o eval/\n"
+                      "markers.json: {\"static\": [[x, y, z], ...], \"dynamic\": [[x, y, z], ...]} (>= 4 pairs), or per\n"
+                      "capture {\"views\": [frame, frame], \"uv\": [[[u, v], ...], [[u, v], ...]]}: clicks in two views")
+    compose.add_argument("static_run", type=Path, help="a static run folder (the scene)")
+    compose.add_argument("dynamic_run", type=Path, help="a run folder trained with --dynamic (the product)")
+    compose.add_argument("--markers", type=Path, required=True, help="corresponding points of both captures (JSON)")
+    compose.add_argument("-o", "--out", type=Path, required=True, help="composition folder to write")
+    compose.add_argument("--blend", type=float, help="the paper's fixed colour blend (0.95) instead of density weighting")
+    compose.add_argument("--threshold", type=float,
+                         help="RANSAC inlier distance, static scene units (default: 1%% of the markers' extent)")
+    compose.add_argument("--overwrite", action="store_true", help="replace an existing composition folder")
+    compose.add_argument("--json", action="store_true", help="print the composition report as JSON")
+
+
+def cmd_compose(args) -> int:
+    from vitrina.compose import compose_runs
+
+    report = compose_runs(args.static_run, args.dynamic_run, args.markers, args.out, args.blend, args.threshold,
+                          args.overwrite)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    error = report["alignment"]["reprojection"]
+    print(f"{args.out}: {sum(report['inliers'])} of {len(report['inliers'])} marker pairs agree; scale "
+          f"{report['similarity']['scale']:.4f}, re-projection error {error['mean_px']:.2f} px mean, "
+          f"{error['max_px']:.2f} px max")
     return 0
 
 
@@ -158,7 +242,7 @@ def _bake_render_parsers(verbs) -> None:
     render.epilog = ("examples:\n  vitrina render scene.vitrina --orbit 60 -o turntable.mp4\n"
                      "  vitrina render scene.vitrina --data ../shared/data/blender_lego_400 --split test --every 8 -o renders/\n"
                      "  vitrina render scene.vitrina --camera camera.json -o shot/")
-    render.add_argument("asset", type=Path, help="a .vitrina asset")
+    render.add_argument("asset", type=Path, help="a .vitrina asset (or, with --data, a dynamic run or a composition)")
     source = render.add_mutually_exclusive_group(required=True)
     source.add_argument("--camera", help="a JSON file (or inline JSON) with a camera or {\"frames\": [...]}, "
                                          "nerfstudio style: transform_matrix, w, h, fl_x or camera_angle_x")
@@ -199,6 +283,28 @@ def _segment_parser(verbs) -> None:
     segment.add_argument("--json", action="store_true", help="print the segmentation report as JSON")
 
 
+def _view_parser(verbs) -> None:
+    view = verbs.choices["view"]
+    view.epilog = ("examples:\n  vitrina view scene.vitrina\n"
+                   "  vitrina view scene.vitrina --port 8080 --no-open\n"
+                   "  vitrina view scene.vitrina --host 0.0.0.0   # other machines too (WebXR itself needs localhost or https:\n"
+                   "                                              # for a USB headset use adb reverse tcp:8000 tcp:8000)")
+    view.add_argument("asset", type=Path, help="a .vitrina asset")
+    view.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0: any free port)")
+    view.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    view.add_argument("--no-open", action="store_true", help="do not open a browser tab")
+
+
+def cmd_view(args) -> int:
+    from vitrina.viewer import ViewerConfig, serve
+
+    if not 0 <= args.port <= 65535:
+        raise VitrinaError(f"--port {args.port}: give 0 to 65535")
+    serve(args.asset, ViewerConfig(host=args.host, port=args.port, open_browser=not args.no_open),
+          log=lambda msg: print(msg, flush=True))
+    return 0
+
+
 def cmd_segment(args) -> int:
     from vitrina import datasets
     from vitrina.segment import SegmentConfig, save, segment
@@ -235,7 +341,11 @@ def cmd_bake(args) -> int:
                     prune_psnr=None if args.prune_psnr == 0 else args.prune_psnr)
     if args.no_prune:
         config.prune_k = None
-    report = bake_run(args.run, args.out, config, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    from vitrina.bake.dynamic import bake_dynamic_run
+    from vitrina.train.dynamic import is_dynamic_run
+
+    bake_any = bake_dynamic_run if is_dynamic_run(args.run) else bake_run  # a dynamic run: static part + product
+    report = bake_any(args.run, args.out, config, log=lambda msg: print(msg, file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -250,8 +360,10 @@ def cmd_bake(args) -> int:
 def cmd_render(args) -> int:
     from vitrina.asset import read_asset
     from vitrina.player import RenderConfig
-    from vitrina.player.output import render_asset, select_cameras
+    from vitrina.player.output import data_times, render_asset, select_cameras
 
+    if args.asset.is_dir():
+        return _render_fields(args)
     try:
         size = tuple(int(v) for v in args.size.lower().split("x"))
         assert len(size) == 2 and min(size) > 0
@@ -263,13 +375,28 @@ def cmd_render(args) -> int:
     config = RenderConfig(step_ratio=args.step_ratio, early_stop=0.0 if args.no_early_stop else 0.05,
                           skip=not args.no_skip, lod=not args.no_lod)
     summary = render_asset(args.asset, args.out, cameras, stems, truth, background, config, args.fps,
-                           log=lambda msg: print(msg, file=sys.stderr, flush=True))
+                           log=lambda msg: print(msg, file=sys.stderr, flush=True),
+                           times=data_times(args.data, args.split, args.every))
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
     psnr = f", PSNR {summary['psnr_mean']:.2f} dB" if "psnr_mean" in summary else ""
     print(f"{args.out}: {summary['frames']} frames, {summary['ms_mean']:.0f} ms/frame, "
           f"{summary['samples_per_ray_mean']:.1f} samples/ray{psnr}")
+    return 0
+
+
+def _render_fields(args) -> int:
+    """``vitrina render RUN|COMPOSITION --data DATA``: the fields themselves, each frame at its time."""
+    from vitrina.compose import eval_composition, is_composition
+    from vitrina.train.dynamic import eval_dynamic_run, is_dynamic_run
+
+    if args.data is None or not (is_composition(args.asset) or is_dynamic_run(args.asset)):
+        raise VitrinaError(f"{args.asset}: a folder renders only as a dynamic run or a composition, with --data; "
+                           "for an asset give the .vitrina file")
+    render = eval_composition if is_composition(args.asset) else eval_dynamic_run
+    result = render(args.asset, args.data, args.split, args.every, args.out)
+    print(json.dumps(result) if args.json else f"{args.out}: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f}")
     return 0
 
 
@@ -314,9 +441,107 @@ def cmd_process(args) -> int:
     return 0
 
 
-COMMANDS = {"info": cmd_info, "process": cmd_process, "train": cmd_train, "eval": cmd_eval}
-COMMANDS.update(bake=cmd_bake, render=cmd_render)
-COMMANDS.update(segment=cmd_segment)
+def _chain_export_parsers(verbs) -> None:
+    run = verbs.choices["run"]
+    run.epilog = ("examples:\n  vitrina run photos/ -o out/                  # then open out/report.html\n"
+                  "  vitrina run clip.mp4 -o out/ --preset quest2 --budget-minutes 5\n"
+                  "  vitrina run photos/ -o out/                  # again: finished stages are skipped\n"
+                  "  vitrina run photos/ -o out/ --force          # everything again")
+    run.add_argument("input", type=Path, help="a folder of 15-20 JPG/PNG photos, or an mp4/mov video")
+    run.add_argument("-o", "--out", type=Path, required=True, help="output folder (scene/, run/, asset, report)")
+    run.add_argument("--preset", default="pico4", choices=["pc", "pico4", "quest2"],
+                     help="the asset to evaluate and view (all three are baked for the size table; default pico4)")
+    run.add_argument("--budget-minutes", type=float, default=10.0, help="training budget (default 10)")
+    run.add_argument("--max-size", type=int, default=800, help="long side of the scene's images, px (default 800)")
+    run.add_argument("--frames", type=int, default=20, help="frames to take from a video (default 20)")
+    run.add_argument("--force", action="store_true", help="redo every stage (default: skip finished ones)")
+    run.add_argument("--json", action="store_true", help="print the chain's state as JSON")
+
+    demo = verbs.choices["demo"]
+    demo.epilog = ("examples:\n  vitrina demo                     # out: demo/, then the viewer at http://127.0.0.1:8000/\n"
+                   "  vitrina demo -o /tmp/demo --no-view")
+    demo.add_argument("-o", "--out", type=Path, default=Path("demo"), help="output folder (default: demo)")
+    demo.add_argument("--no-view", action="store_true", help="do not start the viewer (for scripts)")
+    demo.add_argument("--port", type=int, default=8000, help="viewer port (default 8000)")
+    demo.add_argument("--static-only", action="store_true", help="skip the dynamic product clip")
+    demo.add_argument("--force", action="store_true", help="redo every stage")
+    demo.add_argument("--json", action="store_true", help="print the chain's state as JSON")
+    demo.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # test size: seconds, not minutes
+
+    export = verbs.choices["export"]
+    export.epilog = ("examples:\n  vitrina export scene.vitrina -o scene.glb --faces 100000\n"
+                     "  vitrina export run/ --format ply -o points.ply\n"
+                     "GLB is +Y up (glTF), one scene unit = 1 m; PLY stays in vitrina's +Z-up frame.")
+    export.add_argument("source", type=Path, help="a .vitrina asset or a run folder")
+    export.add_argument("-o", "--out", type=Path, required=True, help="the .glb or .ply file to write")
+    export.add_argument("--format", choices=["glb", "ply"], help="default: from the file name")
+    export.add_argument("--faces", type=int, default=200_000, help="GLB: triangles after simplification (default 200000)")
+    export.add_argument("--surface", type=float, default=0.5,
+                        help="iso-level as a share of solid matter's density (default 0.5: half-maximum)")
+    export.add_argument("--iso", type=float, help="an explicit iso density per scene unit (overrides --surface)")
+    export.add_argument("--level", type=int, default=0, help="asset LOD level to export (default 0, the finest)")
+    export.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    export.add_argument("--json", action="store_true", help="print the export summary as JSON")
+
+
+def _chain_summary(out: Path, state: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(state, indent=2))
+        return
+    report = state["stages"]["report"]["result"]
+    field, asset = report.get("field_psnr"), report.get("asset_psnr")
+    size = (out / "asset.vitrina").stat().st_size / 2 ** 20
+    print(f"{out}: asset {out / 'asset.vitrina'} ({size:.1f} MiB); held-out PSNR: field "
+          f"{'-' if field is None else f'{field:.2f}'} dB, asset {'-' if asset is None else f'{asset:.2f}'} dB; "
+          f"report {out / 'report.html'}")
+
+
+def cmd_run(args) -> int:
+    from vitrina.capture import CaptureConfig
+    from vitrina.pipeline import RunConfig, run_chain
+    from vitrina.train import TrainConfig
+
+    config = RunConfig(preset=args.preset, capture=CaptureConfig(max_size=args.max_size, frames=args.frames),
+                       train=TrainConfig(budget_minutes=args.budget_minutes))
+    _chain_summary(args.out, run_chain(args.input, args.out, config, force=args.force), args.json)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from dataclasses import replace
+
+    from vitrina.pipeline import DemoConfig, demo, tiny_demo_config
+
+    config = tiny_demo_config() if args.tiny else DemoConfig()
+    if args.static_only:
+        config = replace(config, dynamic=False)
+    _chain_summary(args.out, demo(args.out, config, force=args.force), args.json)
+    if args.no_view:
+        return 0
+    return COMMANDS["view"](build_parser().parse_args(["view", str(args.out / "asset.vitrina"),
+                                                       "--port", str(args.port)]))
+
+
+def cmd_export(args) -> int:
+    from vitrina.export import ExportConfig, export
+
+    fmt = args.format or args.out.suffix.lower().lstrip(".")
+    config = ExportConfig(format=fmt, faces=args.faces, surface=args.surface, iso=args.iso, level=args.level)
+    summary = export(args.source, args.out, config, args.overwrite,
+                     log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    count = f"{summary['faces']} triangles" if fmt == "glb" else f"{summary['points']} points"
+    print(f"{args.out}: {count}, {summary['bytes'] / 2 ** 20:.1f} MiB, iso density {summary['iso_density']:.3g}, "
+          f"{summary['seconds']:.0f} s")
+    return 0
+
+
+COMMANDS = {"info": cmd_info, "process": cmd_process, "segment": cmd_segment, "train": cmd_train,
+            "compose": cmd_compose, "bake": cmd_bake, "render": cmd_render, "view": cmd_view, "export": cmd_export,
+            "eval": cmd_eval, "run": cmd_run, "demo": cmd_demo}
+assert set(COMMANDS) == set(VERBS)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -324,9 +549,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.verb is None:
         parser.print_help()
-        return 2
-    if args.verb not in COMMANDS:
-        print(f"vitrina {args.verb}: not built yet (issue #{VERBS[args.verb][1]})", file=sys.stderr)
         return 2
     try:
         return COMMANDS[args.verb](args)

@@ -56,11 +56,34 @@ def select_cameras(camera: str | None = None, orbit: int | None = None, data: Pa
             scene.background)
 
 
+def data_times(data: Path | None, split: str = "test", every: int = 8):
+    """Per-frame times of the cameras :func:`select_cameras` takes from ``data`` (None: no times)."""
+    if data is None:
+        return None
+    from vitrina.datasets import load
+
+    scene = load(data)
+    return None if scene.times is None or split not in scene.splits else scene.times[scene.splits[split][::every]]
+
+
 def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str], ground_truth=None,
-                 background=None, config: RenderConfig = RenderConfig(), fps: int = 30, log=print) -> dict:
+                 background=None, config: RenderConfig = RenderConfig(), fps: int = 30, log=print,
+                 times=None) -> dict:
     """Render every camera; ``out`` is a folder (``<stem>.png`` and ``render.json``) or an ``.mp4``.
-    Returns the summary (per-frame ms, samples per ray, PSNR against ``ground_truth(k)`` when given)."""
-    scene = PlayerScene.from_asset(read_asset(asset_path))
+    Returns the summary (per-frame ms, samples per ray, PSNR against ``ground_truth(k)`` when given).
+
+    Dynamic objects are shown at ``times[k]`` (normalised clip time, a dataset frame's ``time``) for
+    camera k, or without ``times`` at ``k / fps`` seconds of playback (an orbit video animates)."""
+    asset = read_asset(asset_path)
+    if asset.dynamic:
+        from vitrina.player.dynamic import AnimatedScene
+
+        animated = AnimatedScene(asset)
+        scene_at = (lambda k: animated.at(clip=float(times[k]))) if times is not None else \
+            (lambda k: animated.at(seconds=k / fps))
+    else:
+        static = PlayerScene.from_asset(asset)
+        scene_at = lambda k: static  # noqa: E731
     out = Path(out)
     video = out.suffix.lower() == ".mp4"
     if video and ground_truth is not None:
@@ -68,7 +91,7 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
     (out.parent if video else out).mkdir(parents=True, exist_ok=True)
     frames, records = [], []
     for k in range(len(cameras)):
-        result = scene.render(cameras, k, config, background)
+        result = scene_at(k).render(cameras, k, config, background)
         image = _to_uint8(result["rgb"])
         record = {"frame": stems[k], "ms": round(result["seconds"] * 1000, 1),
                   "samples_per_ray": round(float(result["samples"].mean()), 2)}

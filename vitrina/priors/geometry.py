@@ -53,7 +53,7 @@ class GeometryPrior:
 def build_geometry_prior(points: np.ndarray, colors: np.ndarray | None,
                          config: GeometryPriorConfig = GeometryPriorConfig()) -> GeometryPrior | None:
     """The prior of ``points (P, 3)`` (``colors (P, 3)`` uint8 or None), or None when too few points
-    survive the outlier filter for a surface to mean anything."""
+    survive the outlier filter, or they make no surface."""
     import open3d as o3d  # heavy import (~1 s): only when priors are used
 
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -67,11 +67,14 @@ def build_geometry_prior(points: np.ndarray, colors: np.ndarray | None,
     if len(kept) < config.min_points:
         return None
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(config.normal_neighbours))
-    # Poisson needs consistently oriented normals; orienting towards one point broke surfaces
-    # (shared/notes/platform.md)
-    cloud.orient_normals_consistent_tangent_plane(config.normal_neighbours)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, support = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=config.poisson_depth)
+    try:
+        # Poisson needs consistently oriented normals; orienting towards one point broke surfaces
+        # (shared/notes/platform.md)
+        cloud.orient_normals_consistent_tangent_plane(config.normal_neighbours)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            mesh, support = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=config.poisson_depth)
+    except RuntimeError:  # degenerate clouds (e.g. nearly planar): qhull's "topology error" in the orientation
+        return None
     support = np.asarray(support)
     mesh.remove_vertices_by_mask(support < np.quantile(support, config.trim_quantile))
     lo, hi = points[kept].min(0), points[kept].max(0)

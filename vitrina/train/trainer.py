@@ -85,7 +85,13 @@ class TrainConfig:
     geometry_prior: bool = True  # densify the points by Poisson (False: the sparse points alone)
     prior: GeometryPriorConfig = dataclass_field(default_factory=GeometryPriorConfig)
     depth_prior: bool = True  # L_geo (needs the geometry prior)
-    surface_confidence: float = 0.2  # L_geo weight of the Poisson depth (SfM points' depth: 1)
+    # L_geo weight of the Poisson surface's depth (the SfM points' own depth: 1). 0 by measurement:
+    # lego-20, 400 steps, held-out PSNR 18.55 without L_geo, 18.29 with the points' depth, 16.06 with
+    # the surface's at 0.2 too (280 points give a blob with ~0.1 units median depth error)
+    surface_confidence: float = 0.0
+    # rays with a depth target are few (lego-20: 2.6k of 3.2M): each step renders this many of them
+    # besides the photometric batch, so L_geo is a mean over enough rays to be stable
+    depth_rays_per_step: int = 512
     # convergence: stop when the mean loss of the last `converge_window` steps differs from the
     # window before by less than `converge_tol` (relative), then train `converge_tail` more steps at
     # a tenth of the learning rate
@@ -140,7 +146,7 @@ class Trainer:
         if has_points and config.geometry_prior and (config.init_from_points or config.depth_prior):
             self.prior = build_geometry_prior(points, colors, config.prior)
             self.notes.append(f"geometry prior: {self.prior.summary()}" if self.prior else
-                              f"geometry prior: off ({len(points)} points are too few for a surface)")
+                              f"geometry prior: off (no surface from {len(points)} points)")
         if has_points and config.init_from_points:
             if self.prior is not None:
                 points, colors = self.prior.dense_points, self.prior.dense_colors
@@ -212,6 +218,14 @@ class Trainer:
                           f"training views with the poses fixed")
         return sparse.points, sparse.point_colors
 
+    def _drop_unreachable_depth(self) -> None:
+        """A depth target that the ray cannot reach inside the (possibly shrunk) box would only pull
+        density onto the box's faces: its confidence becomes 0."""
+        t_near, t_far = ray_box(self.rays.origins, self.rays.dirs, self.box)
+        d = self.rays.depth
+        self.rays.depth_confidence[(d < t_near) | (d > t_far)] = 0.0
+        self.depth_rays = (self.rays.depth_confidence > 0).nonzero()[:, 0]  # (K,) indices into the bank
+
     def _add_depth_prior(self) -> None:
         """Per training ray: the prior's distance along the ray and its confidence (``rays.depth``)."""
         cams, frames = self.scene.cameras, self.train_frames
@@ -223,11 +237,10 @@ class Trainer:
         confident = points > 0
         distance = torch.where(confident, points, surface) / self.rays.z_scale  # z-depth -> ray distance
         confidence = torch.where(confident, 1.0, torch.where(surface > 0, self.config.surface_confidence, 0.0))
-        # a target the ray cannot reach inside the box would only pull density onto the box's faces
-        t_near, t_far = ray_box(self.rays.origins, self.rays.dirs, self.box)
-        confidence[(distance < t_near) | (distance > t_far)] = 0.0
         self.rays.depth, self.rays.depth_confidence = distance, confidence.float()
-        confident &= confidence > 0
+        self._drop_unreachable_depth()
+        confident &= self.rays.depth_confidence > 0
+        confidence = self.rays.depth_confidence
         self.notes.append(f"depth prior: {int(confident.sum())} rays from points, "
                           f"{int(((confidence > 0) & ~confident).sum())} from the surface")
 
@@ -245,6 +258,8 @@ class Trainer:
             box = torch.stack([self.occupancy.box[0] + lo * size, self.occupancy.box[0] + hi * size])
         self.field.resample(box, resolution)
         self.box = self.field.box.clone()
+        if self.rays.depth is not None:
+            self._drop_unreachable_depth()
         old = self.occupancy
         self.occupancy = OccupancyGrid(self.box, old.resolution)
         centres = self.occupancy.cell_centers()
@@ -351,10 +366,18 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         idx = rays.indices(cfg.rays_per_step, self.generator)
-        origins, dirs, target = rays.origins[idx], rays.dirs[idx], rays.rgb[idx]
+        depth_idx = None
+        if rays.depth is not None and alpha > 0 and cfg.depth_rays_per_step > 0:
+            with_depth = self.depth_rays
+            if len(with_depth):
+                pick = torch.randint(0, len(with_depth), (cfg.depth_rays_per_step,), generator=self.generator)
+                depth_idx = with_depth[pick]
+        n = len(idx)
+        both = idx if depth_idx is None else torch.cat([idx, depth_idx])
+        origins, dirs, target = rays.origins[both], rays.dirs[both], rays.rgb[idx]
         out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
                                 self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
-        err = out["rgb"] - target
+        err = out["rgb"][:n] - target
         mse = err.detach().pow(2).mean().item()
         per_ray = (err.pow(2) if cfg.appearance_loss == "mse" else err.abs()).mean(-1)
         if rays.weight is not None:
@@ -364,13 +387,12 @@ class Trainer:
             appearance = per_ray.mean()
         loss = beta * appearance
         geometry = 0.0
-        if rays.depth is not None and alpha > 0:
-            c = rays.depth_confidence[idx]
-            if c.sum() > 0:
-                # rendered distance (opacity-weighted, so an empty ray is pulled to the surface too)
-                geo = (c * (out["depth"] - rays.depth[idx]).abs()).sum() / c.sum() / self.extent
-                loss = loss + alpha * geo
-                geometry = geo.item()
+        if depth_idx is not None:
+            c = rays.depth_confidence[depth_idx]
+            # rendered distance (opacity-weighted, so an empty ray is pulled to the surface too)
+            geo = (c * (out["depth"][n:] - rays.depth[depth_idx]).abs()).sum() / c.sum() / self.extent
+            loss = loss + alpha * geo
+            geometry = geo.item()
         if self.step == 0:
             self.initial_loss = mse  # the ablation's "loss at step 0" (photometric MSE), with or without init
         self.optimizer.zero_grad(set_to_none=False)

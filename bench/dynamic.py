@@ -1,0 +1,207 @@
+"""Dynamic product benchmark (issue 8): D-NeRF scenes, ablations and the synth composition.
+
+    .venv/bin/python bench/dynamic.py --case deformation --budget-minutes 20   # one case -> results/dynamic/<case>.json
+    .venv/bin/python bench/dynamic.py --report                                 # the table of every case run so far
+
+Cases: ``deformation``, ``collision`` (D-NeRF at 400x400: images and per-frame intrinsics halved),
+``lego_tiny`` (100x100 npz), the ablations ``deformation_no_time`` (L_time off) and
+``deformation_everywhere`` (Δ over the whole scene box instead of the dynamic region), and
+``compose`` (synth room + separately captured turning watch, 4 stand markers + 2 outliers).
+Test PSNR / SSIM are on every ``--every``-th test frame. Dynamic SSIM: SSIM between consecutive renders
+of a fixed camera (the first test camera, half size) over ``--dynamic-frames`` consecutive frame
+times from t = 0.4 (D-NeRF has one camera per time, so there is no ground-truth sequence to compare
+with). Each case records the machine's load average; the machine is a shared 2-core CPU.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vitrina.datasets import load
+from vitrina.evaluate import psnr, ssim
+from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer, resize_scene
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+RESULTS = Path(__file__).resolve().parent / "results"
+SCENES = {"deformation": ("dnerf_deformation", 0.5), "collision": ("dnerf_collision", 0.5),
+          "lego_tiny": ("dnerf_lego_tiny", 1.0)}
+ABLATIONS = {"deformation_no_time": ("deformation", {"time_weight": 0.0}),
+             "deformation_everywhere": ("deformation", {"region": "scene"})}
+CASES = list(SCENES) + list(ABLATIONS) + ["compose", "cost"]
+
+
+def machine() -> dict:
+    return {"machine": f"{platform.machine()} {os.cpu_count()}-core CPU (shared)", "load_avg": os.getloadavg()}
+
+
+def dynamic_ssim(trainer: DynamicTrainer, camera: int, frames: int) -> float:
+    """Mean SSIM between consecutive renders of one (half-size) camera over consecutive frame times."""
+    cams = trainer.scene.cameras[[camera]].scaled(0.5)
+    from vitrina.render.joint import PlacedField, render_image_joint
+
+    placed = [PlacedField(trainer.dynamic_field, trainer.occupancy)]
+    bg = trainer.envmap if trainer.envmap is not None else trainer.background
+    renders = [render_image_joint(placed, cams, 0, 0.4 + k * trainer.frame_dt, trainer.sample_step, bg,
+                                  trainer.config.early_stop)["rgb"] for k in range(frames)]
+    return float(np.mean([ssim(a, b) for a, b in zip(renders[:-1], renders[1:])]))
+
+
+def run_scene(case: str, budget: float, every: int, dynamic_frames: int) -> dict:
+    base, overrides = ABLATIONS.get(case, (case, {}))
+    folder, scale = SCENES[base]
+    scene = resize_scene(load(DATA / folder), scale)
+    train, test = scene.splits["train"], scene.splits["test"][::every]
+    config = DynamicTrainConfig(budget_minutes=budget, **overrides)
+    start_load = os.getloadavg()
+    trainer = DynamicTrainer(scene, config, train, log=lambda r: None)
+    fit = trainer.fit()
+    scores = []
+    render_start = time.perf_counter()
+    for i in test:
+        image = trainer.render_frame(int(i))
+        scores.append((psnr(image, scene.load_image(int(i))), ssim(image, scene.load_image(int(i)))))
+    render_s = (time.perf_counter() - render_start) / max(len(test), 1)
+    params = trainer.dynamic_field.parameter_count
+    return {"case": case, "scene": folder, "size": f"{int(scene.cameras.width[0])}x{int(scene.cameras.height[0])}",
+            "budget_min": budget, "train_s": round(fit["seconds"], 1), "steps": fit["steps"],
+            "psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores])),
+            "test_frames": len(test), "render_s_per_frame": round(render_s, 1),
+            "dynamic_ssim": dynamic_ssim(trainer, int(test[0]), dynamic_frames),
+            "region_fraction": trainer.region.mask.fraction, "params": params,
+            "load_avg_start": start_load, **machine()}
+
+
+def run_compose(budget: float) -> dict:
+    """Static room and dynamic watch trained for ``budget`` minutes each, composed, scored on the clip."""
+    from vitrina.compose import compose_runs, eval_composition
+    from vitrina.compose.synth import make_synth_composition
+    from vitrina.synth import SynthConfig
+    from vitrina.train.dynamic import train_dynamic_run
+    from vitrina.train.run import train_run
+    from vitrina.train.trainer import TrainConfig
+
+    with tempfile.TemporaryDirectory(prefix="vitrina-compose-") as tmp:
+        tmp = Path(tmp)
+        inputs = make_synth_composition(tmp / "data", SynthConfig(product="watch", width=200, height=150), n_frames=30)
+        train_run(inputs.static, tmp / "room_run", TrainConfig(budget_minutes=budget), log=lambda r: None)
+        train_dynamic_run(inputs.dynamic, tmp / "product_run", DynamicTrainConfig(budget_minutes=budget),
+                          holdout_views="::5", log=lambda r: None)
+        report = compose_runs(tmp / "room_run", tmp / "product_run", inputs.markers, tmp / "composition")
+        held = eval_composition(tmp / "composition", inputs.truth, "train", 5, tmp / "eval")
+        fixed = eval_composition_blend(tmp / "composition", inputs.truth, tmp / "eval_blend")
+        truth_sim = inputs.similarity
+    return {"case": "compose", "budget_min_each": budget,
+            "reprojection_mean_px": report["alignment"]["reprojection"]["mean_px"],
+            "reprojection_max_px": report["alignment"]["reprojection"]["max_px"],
+            "inliers": int(sum(report["inliers"])), "markers": len(report["inliers"]),
+            "scale_error": abs(report["similarity"]["scale"] - 1 / truth_sim.scale),
+            "composite_psnr": held["psnr"], "composite_ssim": held["ssim"],
+            "composite_psnr_blend_0.95": fixed["psnr"], **machine()}
+
+
+def run_cost(points: int = 200_000, repeats: int = 3) -> dict:
+    """The player's choice (docs/asset-format.md): Δ per sample from the MLP vs from keyframe grids."""
+    import torch
+
+    from vitrina.asset import Deformation
+    from vitrina.fields.deformation import DeformationField, DeformationFieldConfig
+    from vitrina.player.dynamic import displacement_at
+
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    mlp = DeformationField(DeformationFieldConfig(), box)
+    x, t = torch.rand(points, 3) * 2 - 1, torch.rand(points)
+    grids = Deformation(((-1.0,) * 3, (1.0,) * 3), np.random.default_rng(0).integers(0, 256, (16, 32, 32, 32, 3), np.uint8),
+                        (-0.1,) * 3, (0.1,) * 3, ((-1.0,) * 3, (1.0,) * 3), np.ones((1, 1, 1), np.uint8))
+    from vitrina.fields.grid import trilinear
+
+    pair = torch.rand(32 ** 3, 6)  # two keyframes' displacement vertices side by side: one gather reads both
+
+    def grids_torch():
+        both = trilinear(pair, 32, (x + 1) / 2)
+        return 0.63 * both[:, :3] + 0.37 * both[:, 3:]
+
+    timings = {}
+    for name, fn in {"mlp": lambda: mlp(x, t), "grids": lambda: displacement_at(grids, 0.37, x.numpy()),
+                     "grids_torch": grids_torch}.items():
+        with torch.no_grad():
+            fn()
+            start = time.perf_counter()
+            for _ in range(repeats):
+                fn()
+        timings[name] = (time.perf_counter() - start) / repeats / points * 1e9  # ns per sample
+    return {"case": "cost", "ns_per_sample_mlp": timings["mlp"], "ns_per_sample_grids_numpy": timings["grids"],
+            "ns_per_sample_grids_torch": timings["grids_torch"],
+            "mlp_macs_per_sample": sum(p.numel() for p in mlp.parameters() if p.dim() == 2),
+            "grid_reads_per_sample": 16, **machine()}
+
+
+def eval_composition_blend(path: Path, truth: Path, out: Path) -> dict:
+    """The same frames with the paper's fixed 0.95 blend instead of density weighting."""
+    from vitrina.compose import composition_renderer
+    from vitrina.train.run import evaluate_frames
+
+    scene = load(truth)
+    render = composition_renderer(path, blend=0.95)
+    frames = scene.splits["train"][::5]
+    return evaluate_frames(lambda cameras, i: render(cameras, i, float(scene.times[i])), scene, frames, out)
+
+
+def report() -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    rows = {p.stem: json.loads(p.read_text()) for p in sorted((RESULTS / "dynamic").glob("*.json"))}
+    table = Table(title=f"dynamic product (issue 8) — {machine()['machine']}")
+    for col in ("case", "size", "train", "steps", "PSNR", "SSIM", "dyn. SSIM", "Δ params", "object params", "load"):
+        table.add_column(col)
+    for name, r in rows.items():
+        if name in ("compose", "cost"):
+            continue
+        table.add_row(name, r["size"], f"{r['train_s'] / 60:.1f} min", str(r["steps"]), f"{r['psnr']:.2f}",
+                      f"{r['ssim']:.3f}", f"{r['dynamic_ssim']:.3f}", f"{r['params']['deformation']:,}",
+                      f"{r['params']['total']:,}", " ".join(f"{v:.1f}" for v in r["load_avg_start"]))
+    console = Console()
+    console.print(table)
+    if "compose" in rows:
+        c = rows["compose"]
+        console.print(f"compose (synth, {c['budget_min_each']} min per run): markers {c['inliers']}/{c['markers']} inliers, "
+                      f"re-projection {c['reprojection_mean_px']:.3f} px mean / {c['reprojection_max_px']:.3f} max; "
+                      f"composite PSNR {c['composite_psnr']:.2f} dB (fixed 0.95 blend: {c['composite_psnr_blend_0.95']:.2f})")
+    if "cost" in rows:
+        c = rows["cost"]
+        console.print(f"Δ per sample: MLP {c['ns_per_sample_mlp']:.0f} ns ({c['mlp_macs_per_sample']:,} multiply-adds), "
+                      f"keyframe grids {c['ns_per_sample_grids_torch']:.0f} ns (one PyTorch gather; {c['grid_reads_per_sample']} reads), "
+                      f"{c['ns_per_sample_grids_numpy']:.0f} ns (the player's NumPy path)")
+    (RESULTS / "dynamic.json").write_text(json.dumps({**machine(), "cases": rows}, indent=2))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--case", choices=CASES)
+    parser.add_argument("--budget-minutes", type=float, default=20.0)
+    parser.add_argument("--every", type=int, default=3, help="score every N-th test frame (default 3)")
+    parser.add_argument("--dynamic-frames", type=int, default=8)
+    parser.add_argument("--tag", help="store the result as <case>_<tag> (e.g. the same case at another budget)")
+    parser.add_argument("--report", action="store_true")
+    args = parser.parse_args()
+    if args.case:
+        result = (run_compose(args.budget_minutes) if args.case == "compose" else run_cost() if args.case == "cost"
+                  else run_scene(args.case, args.budget_minutes, args.every, args.dynamic_frames))
+        (RESULTS / "dynamic").mkdir(parents=True, exist_ok=True)
+        name = f"{args.case}_{args.tag}" if args.tag else args.case
+        result["case"] = name
+        (RESULTS / "dynamic" / f"{name}.json").write_text(json.dumps(result, indent=2))
+        print(json.dumps({k: v for k, v in result.items() if k != "params"}))
+    if args.report or not args.case:
+        report()
+
+
+if __name__ == "__main__":
+    main()

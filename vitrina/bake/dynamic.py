@@ -1,0 +1,123 @@
+"""Bake a dynamic run: the static part of its capture as the asset's static object, the product as a
+dynamic object — its canonical field baked like any field, Δ as per-keyframe displacement grids.
+
+Why grids and not the MLP in the shader: Δ's MLP costs ~25 k multiply-adds per sample, a
+displacement grid lookup two trilinear reads (16 values) and a lerp (bench/dynamic.py, case "cost":
+14 vs 6 µs a sample on the loaded 2-core CPU, where the gather is memory-bound).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vitrina.asset import Deformation, DynamicObject
+from vitrina.bake.bake import bake
+from vitrina.bake.config import BakeConfig
+from vitrina.fields.deformation import DeformedField
+from vitrina.fields.grid import GridField
+
+
+class _StaticPart(torch.nn.Module):
+    """The run's field outside the dynamic region (where Δ = 0, canonical = world): what stands still."""
+
+    def __init__(self, dynamic: DeformedField):
+        super().__init__()
+        self.dynamic = dynamic
+        self.box = dynamic.canonical.box
+
+    def query_density(self, points):
+        return self.dynamic.canonical.query_density(points) * (~self.dynamic.region.contains(points))
+
+    def query_rgb(self, points, dirs=None):
+        return self.dynamic.canonical.query_rgb(points, dirs)
+
+
+class _Crop(torch.nn.Module):
+    """A grid field seen only inside ``box`` (the canonical positions the region maps to)."""
+
+    def __init__(self, field: GridField, box: torch.Tensor):
+        super().__init__()
+        self.field, self.box = field, box
+
+    def query_density(self, points):
+        inside = ((points >= self.box[0]) & (points <= self.box[1])).all(-1)
+        return self.field.query_density(points) * inside
+
+    def query_rgb(self, points, dirs=None):
+        return self.field.query_rgb(points, dirs)
+
+
+@torch.no_grad()
+def displacement_grids(dynamic: DeformedField, keyframes: int, dims: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Δ at the ``dims^3`` vertices of the deformation's box at ``keyframes`` times in [0, 1], zero at
+    vertices outside the region -> ``(K, D, D, D, 3)`` float, and the canonical points' min / max corner."""
+    box = dynamic.deformation.box
+    ticks = torch.linspace(0, 1, dims)
+    vertices = box[0] + torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3) * (box[1] - box[0])
+    inside = dynamic.region.contains(vertices)
+    grids, lo, hi = [], vertices.min(0).values, vertices.max(0).values
+    for t in np.linspace(0.0, 1.0, keyframes):
+        delta = torch.zeros_like(vertices)
+        delta[inside] = dynamic.deformation(vertices[inside], torch.full((int(inside.sum()),), float(t)))
+        grids.append(delta.view(dims, dims, dims, 3).numpy())
+        moved = vertices[inside] + delta[inside]
+        if len(moved):
+            lo, hi = torch.minimum(lo, moved.min(0).values), torch.maximum(hi, moved.max(0).values)
+    return np.stack(grids), lo.numpy(), hi.numpy()
+
+
+def quantize_displacement(grids: np.ndarray) -> tuple[np.ndarray, tuple, tuple]:
+    lo, hi = grids.reshape(-1, 3).min(0), grids.reshape(-1, 3).max(0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    q = np.round((grids - lo) / span * 255).clip(0, 255).astype(np.uint8)
+    return q, tuple(float(v) for v in lo), tuple(float(v) for v in lo + span * (hi > lo))
+
+
+@torch.no_grad()
+def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, background=(1.0, 1.0, 1.0),
+                 keyframes: int = 16, deformation_dims: int = 32, time_range=(0.0, 1.0), log=print):
+    """``(asset with the static part, the dynamic object in it, report)`` for a run's deformed field."""
+    start = time.perf_counter()
+    log("  static part (outside the dynamic region)")
+    result = bake(_StaticPart(dynamic), config, occupancy, background=background, log=log)
+    grids, lo, hi = displacement_grids(dynamic, keyframes, deformation_dims)
+    canonical_box = torch.stack([torch.maximum(torch.as_tensor(lo), dynamic.canonical.box[0]),
+                                 torch.minimum(torch.as_tensor(hi), dynamic.canonical.box[1])]).float()
+    log("  dynamic object: canonical field")
+    canonical = bake(_Crop(dynamic.canonical, canonical_box), config, None, background=background, log=log)
+    q, qmin, qmax = quantize_displacement(grids)
+    gain = None
+    if dynamic.appearance is not None:
+        with torch.no_grad():
+            gain = dynamic.appearance(torch.linspace(0, 1, keyframes)).numpy().astype(np.float32)
+    region = dynamic.region
+    box = dynamic.deformation.box.numpy().astype(np.float64)
+    deformation = Deformation(tuple(map(tuple, box)), q, qmin, qmax, tuple(map(tuple, region.box.numpy().astype(np.float64))),
+                              region.mask.occupied.numpy().astype(np.uint8), gain)
+    level_box = canonical.asset.box
+    obj = DynamicObject(canonical.asset.static.levels, canonical.asset.static.lod_bands, level_box, deformation,
+                        tuple(float(v) for v in time_range), 1.0 / (time_range[1] - time_range[0]))
+    result.asset.dynamic = [obj]
+    report = dict(result.report)
+    report["dynamic"] = {"keyframes": keyframes, "deformation_dims": deformation_dims,
+                         "displacement_range": [qmin, qmax], "canonical": canonical.report,
+                         "deformation_bytes": int(q.nbytes + deformation.region.nbytes),
+                         "seconds": round(time.perf_counter() - start, 2)}
+    result.asset.bake = report
+    return result.asset, report
+
+
+def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 16, log=print) -> dict:
+    from vitrina.asset import write_asset
+    from vitrina.train.dynamic import load_dynamic
+
+    placed, extra = load_dynamic(run)
+    background = tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
+    asset, report = bake_dynamic(placed.field, config, placed.occupancy, background, keyframes, log=log)
+    write_asset(out, asset)
+    report = dict(report)
+    report.update(path=str(out), bytes=Path(out).stat().st_size)
+    return report

@@ -1,0 +1,172 @@
+"""``vitrina compose``: a composition folder places a dynamic run in a static run's scene.
+
+``COMPOSITION/composition.json`` holds the two runs, the similarity (dynamic capture -> static scene),
+the markers and the alignment report; rendering reads the fields of both runs and renders them
+jointly (:mod:`vitrina.render.joint`). The dynamic run contributes only its dynamic region: the rest
+of its capture (its own copy of the room, say) is the static scene's business.
+
+Markers file (JSON), both captures alike::
+
+    {"static":  [[x, y, z], ...],                                  # >= 4 points in the static scene, or
+     "dynamic": {"views": [3, "r_0012"], "uv": [[[u, v], ...], [[u, v], ...]]}}   # clicks in two views
+
+Views are frame indices or frame stems of the run's dataset; clicks are pixels of its images as stored.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vitrina.compose.align import Similarity, fit_similarity, reprojection_error, triangulate
+from vitrina.datasets import Scene, load
+from vitrina.errors import VitrinaError
+from vitrina.render.joint import PlacedField, render_image_joint
+from vitrina.train.checkpoint import load_field
+from vitrina.train.dynamic import background_of, is_dynamic_run, load_dynamic
+from vitrina.train.run import evaluate_frames
+
+SPEC = "composition.json"
+
+
+def is_composition(path: Path) -> bool:
+    return (Path(path) / SPEC).exists()
+
+
+def _run_data(run: Path) -> Path:
+    config = Path(run) / "config.json"
+    if not config.exists():
+        raise VitrinaError(f"{run} is not a run folder (no config.json); train it with vitrina train")
+    return Path(json.loads(config.read_text())["data"])
+
+
+def _frame_index(scene: Scene, view, where: str) -> int:
+    names = scene.frame_names()
+    if isinstance(view, int) and not isinstance(view, bool) and 0 <= view < len(scene):
+        return view
+    if isinstance(view, str) and view in names:
+        return names.index(view)
+    raise VitrinaError(f"markers: {where} view {view!r} is neither a frame index below {len(scene)} nor a frame stem")
+
+
+def marker_points(entry, scene_of, where: str) -> tuple[np.ndarray, dict[int, np.ndarray] | None]:
+    """``(N, 3)`` points of one capture's markers, and its clicks per view when given as clicks.
+    ``scene_of()`` loads that capture's scene (only needed for clicks)."""
+    if isinstance(entry, list):
+        try:
+            points = np.asarray(entry, np.float64)
+        except (TypeError, ValueError):
+            points = np.zeros(0)
+        if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
+            raise VitrinaError(f"markers: '{where}' must be a list of [x, y, z] points")
+        return points, None
+    if isinstance(entry, dict) and "views" in entry and "uv" in entry:
+        views, uv = entry["views"], entry["uv"]
+        if not (isinstance(views, list) and len(views) == 2 and isinstance(uv, list) and len(uv) == 2):
+            raise VitrinaError(f"markers: '{where}' clicks need two views and two lists of [u, v]")
+        scene = scene_of()
+        idx = tuple(_frame_index(scene, v, where) for v in views)
+        try:
+            clicks = [np.asarray(c, np.float64).reshape(-1, 2) for c in uv]
+        except (TypeError, ValueError):
+            raise VitrinaError(f"markers: '{where}' clicks must be lists of [u, v] pixels") from None
+        return triangulate(scene.cameras, idx, clicks[0], clicks[1]), dict(zip(idx, clicks))
+    raise VitrinaError(f"markers: '{where}' must be a list of 3-D points or {{\"views\": [a, b], \"uv\": [...]}}")
+
+
+def read_markers(path: Path) -> dict:
+    try:
+        markers = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise VitrinaError(f"no markers file at {path}") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise VitrinaError(f"{path} is not JSON: {exc}") from None
+    if not isinstance(markers, dict) or not {"static", "dynamic"} <= set(markers):
+        raise VitrinaError(f"{path}: expected {{\"static\": ..., \"dynamic\": ...}} marker lists")
+    return markers
+
+
+def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: Path, blend: float | None = None,
+                 threshold: float | None = None, overwrite: bool = False) -> dict:
+    """Align the dynamic run to the static one from the markers and write ``out/composition.json``."""
+    static_run, dynamic_run, out = Path(static_run).resolve(), Path(dynamic_run).resolve(), Path(out)
+    if is_dynamic_run(static_run) or not (static_run / "checkpoints" / "field.pt").exists():
+        raise VitrinaError(f"{static_run} is not a static run (train it without --dynamic)")
+    if not is_dynamic_run(dynamic_run):
+        raise VitrinaError(f"{dynamic_run} is not a dynamic run (train it with --dynamic)")
+    if blend is not None and not 0.0 <= blend <= 1.0:
+        raise VitrinaError(f"--blend {blend}: give a weight in [0, 1] (the paper uses 0.95)")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise VitrinaError(f"{out} exists; pass --overwrite to replace it")
+    markers = read_markers(markers_path)
+    static_scene = load(_run_data(static_run))
+    static_points, static_clicks = marker_points(markers["static"], lambda: static_scene, "static")
+    dynamic_points, _ = marker_points(markers["dynamic"], lambda: load(_run_data(dynamic_run)), "dynamic")
+    similarity, inliers = fit_similarity(dynamic_points, static_points, threshold)
+    placed = similarity.apply(dynamic_points)
+    config = json.loads((static_run / "config.json").read_text())
+    views = np.asarray(config.get("train_frames") or np.arange(len(static_scene)))
+    error = reprojection_error(static_scene.cameras[views], placed[inliers], static_points[inliers],
+                               None if static_clicks is None else
+                               {int(np.flatnonzero(views == i)[0]): uv[inliers] for i, uv in static_clicks.items()
+                                if i in views})
+    report = {"static_run": str(static_run), "dynamic_run": str(dynamic_run), "blend": blend,
+              "similarity": similarity.as_dict(), "markers": {"static": static_points.tolist(),
+                                                              "dynamic": dynamic_points.tolist()},
+              "inliers": inliers.tolist(),
+              "alignment": {"rms_3d": float(np.sqrt(np.mean(np.sum((placed - static_points)[inliers] ** 2, -1)))),
+                            "reprojection": error}}
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    (tmp / SPEC).write_text(json.dumps(report, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return report
+
+
+def load_composition(path: Path) -> tuple[list[PlacedField], object, float, float, float | None]:
+    """``(placed fields [static, dynamic], background, ray step, early stop, blend)`` of a composition."""
+    path = Path(path)
+    try:
+        spec = json.loads((path / SPEC).read_text())
+    except FileNotFoundError:
+        raise VitrinaError(f"{path} is not a composition (no {SPEC}); make one with vitrina compose") from None
+    field, occupancy, extra = load_field(Path(spec["static_run"]))
+    dynamic, _ = load_dynamic(Path(spec["dynamic_run"]))
+    dynamic.field.only_region = True
+    sim = Similarity.from_dict(spec["similarity"])
+    dynamic.scale = sim.scale
+    dynamic.rotation = torch.as_tensor(sim.rotation, dtype=torch.float32)
+    dynamic.translation = torch.as_tensor(sim.translation, dtype=torch.float32)
+    step_ratio = extra.get("step_ratio", 0.5)
+    # the finer of the two grids, in world units, sets the step
+    step = step_ratio * min(field.voxel_size, sim.scale * dynamic.field.canonical.voxel_size)
+    return [PlacedField(field, occupancy), dynamic], background_of(extra), step, extra.get("early_stop", 1e-3), spec["blend"]
+
+
+def composition_renderer(path: Path, blend: float | None = None):
+    """``(cameras, i, time) -> rgb (H, W, 3)``; ``blend`` overrides the composition's own."""
+    objects, background, step, early_stop, own_blend = load_composition(path)
+    blend = own_blend if blend is None else blend
+    return lambda cameras, i, time: render_image_joint(objects, cameras, i, time, step, background, early_stop,
+                                                       blend)["rgb"]
+
+
+def eval_composition(path: Path, data: Path | None, split: str, every: int, out: Path) -> dict:
+    """Render every ``every``-th frame of ``split`` of ``data`` (default: the static run's), each at its
+    camera and time (0 where the data has no times), to ``out/<frame stem>.png`` + ``metrics.json``."""
+    spec = json.loads((Path(path) / SPEC).read_text())
+    data = Path(data) if data is not None else _run_data(Path(spec["static_run"]))
+    scene = load(data)
+    if split not in scene.splits:
+        raise VitrinaError(f"no split '{split}' in {data}; it has: {', '.join(scene.splits)}")
+    render = composition_renderer(path)
+    times = scene.times if scene.times is not None else np.zeros(len(scene))
+    frames = scene.splits[split][::max(every, 1)]
+    return evaluate_frames(lambda cameras, i: render(cameras, i, float(times[i])), scene, frames, out)

@@ -1,0 +1,305 @@
+"""The run report: ``report.json`` (every number) and ``report.html`` (the same, with pictures).
+
+It gathers what the chain wrote (``scene/capture_report.json``, ``run/metrics.jsonl``,
+``run/renders/``, the baked assets) and measures what only the asset can tell: the player's render
+of each held-out view (ground truth | render | error), its frame times, and a turntable video.
+Plots are drawn with PIL (matplotlib is not a dependency: it would be the heaviest one for two
+line charts).
+"""
+from __future__ import annotations
+
+import html
+import json
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from vitrina.errors import VitrinaError
+from vitrina.evaluate.metrics import psnr, ssim
+
+REPORT_DIR = "report"  # images, plots and the video, beside report.html
+
+
+@dataclass
+class ReportConfig:
+    max_holdout: int = 4  # held-out views shown (and rendered by the player)
+    turntable_frames: int = 48  # 0: no video
+    turntable_size: tuple[int, int] = (320, 384)  # W, H px of the turntable (a phone-sized preview)
+    fps: int = 24
+    error_gain: float = 4.0  # the error image shows |render - truth| x this (small errors stay visible)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _png(path: Path, rgb: np.ndarray) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
+    Image.fromarray(np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)).save(tmp)
+    os.replace(tmp, path)
+
+
+def line_plot(series: list[tuple[str, np.ndarray, np.ndarray, tuple]], x_label: str, y_label: str,
+              size: tuple[int, int] = (560, 300), log_y: bool = False) -> Image.Image:
+    """A line chart: ``series`` of (name, x (N,), y (N,), RGB colour), axes with 5 ticks each, a legend."""
+    w, h = size
+    left, right, top, bottom = 64, 16, 16, 44
+    img = Image.new("RGB", size, "white")
+    draw = ImageDraw.Draw(img)
+    xs = np.concatenate([s[1] for s in series])
+    ys = np.concatenate([s[2] for s in series])
+    transform = (lambda v: np.log10(np.maximum(v, 1e-12))) if log_y else (lambda v: np.asarray(v, float))
+    x0, x1 = float(xs.min()), float(xs.max()) if xs.max() > xs.min() else float(xs.min()) + 1
+    ty = transform(ys)
+    y0, y1 = float(ty.min()), float(ty.max()) if ty.max() > ty.min() else float(ty.min()) + 1
+    px = lambda x: left + (np.asarray(x, float) - x0) / (x1 - x0) * (w - left - right)  # noqa: E731
+    py = lambda y: h - bottom - (y - y0) / (y1 - y0) * (h - top - bottom)  # noqa: E731
+    draw.rectangle([left, top, w - right, h - bottom], outline=(120, 120, 120))
+    for k in range(5):
+        fx, fy = x0 + (x1 - x0) * k / 4, y0 + (y1 - y0) * k / 4
+        draw.line([px(fx), h - bottom, px(fx), h - bottom + 4], fill=(80, 80, 80))
+        draw.text((px(fx) - 12, h - bottom + 6), f"{fx:.0f}", fill=(40, 40, 40))
+        label = f"{10 ** fy:.2g}" if log_y else f"{fy:.3g}"
+        draw.line([left - 4, py(fy), left, py(fy)], fill=(80, 80, 80))
+        draw.text((4, py(fy) - 6), label, fill=(40, 40, 40))
+    draw.text(((w - len(x_label) * 6) // 2, h - 16), x_label, fill=(0, 0, 0))
+    draw.text((left + 6, top + 4), y_label, fill=(0, 0, 0))
+    for k, (name, x, y, colour) in enumerate(series):
+        points = list(zip(px(x).tolist(), py(transform(y)).tolist()))
+        if len(points) > 1:
+            draw.line(points, fill=colour, width=2)
+        draw.text((w - right - 150, top + 4 + 14 * k), f"- {name}", fill=colour)
+    return img
+
+
+def training_curves(metrics_path: Path, out_dir: Path) -> dict:
+    """PSNR and loss against training time (PNG plots) from ``metrics.jsonl``; returns their files."""
+    records = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+    if not records:
+        return {}
+    t = np.array([r["time"] for r in records], float)
+    plots = {}
+    psnr_series = [("train PSNR (batch)", t, np.array([r["psnr"] for r in records]), (31, 119, 180))]
+    line_plot(psnr_series, "training time, s", "PSNR, dB").save(out_dir / "curve_psnr.png")
+    plots["psnr"] = f"{REPORT_DIR}/curve_psnr.png"
+    loss_series = [("loss", t, np.array([r["loss"] for r in records]), (214, 39, 40))]
+    line_plot(loss_series, "training time, s", "loss (log)", log_y=True).save(out_dir / "curve_loss.png")
+    plots["loss"] = f"{REPORT_DIR}/curve_loss.png"
+    return {"plots": plots, "steps": int(records[-1]["step"]), "seconds": float(t[-1]),
+            "final_batch_psnr": round(float(records[-1]["psnr"]), 3)}
+
+
+def error_image(render: np.ndarray, truth: np.ndarray, gain: float) -> np.ndarray:
+    """``|render - truth|`` averaged over RGB, times ``gain``, as a black (exact) to yellow (wrong) map."""
+    err = np.clip(np.abs(render - truth).mean(-1) * gain, 0, 1)
+    return np.stack([np.clip(2 * err, 0, 1), np.clip(2 * err - 0.5, 0, 1) * 0.9 + err * 0.1, err * 0.15], -1)
+
+
+def environment(run_dir: Path):
+    """The run's learned environment map as ``dirs (N, 3) -> rgb (N, 3)`` (NumPy), or None when it has
+    a constant background."""
+    import torch
+
+    from vitrina.fields.background import EnvironmentMap
+    from vitrina.train.checkpoint import load_field
+
+    logits = load_field(run_dir)[2].get("envmap")
+    if logits is None:
+        return None
+    envmap = EnvironmentMap(logits.shape[2])
+    with torch.no_grad():
+        envmap.logits.copy_(logits)
+    return lambda dirs: envmap(torch.from_numpy(np.ascontiguousarray(dirs, np.float32))).detach().numpy()
+
+
+def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConfig, background=None) -> dict:
+    """The player's render of each held-out frame beside its photo and the error: PSNR / SSIM of the
+    asset and the player's frame times at the capture's resolution.
+
+    The asset stores no environment map (the viewer draws a constant colour around it), so with
+    ``background`` (the run's environment map, see :func:`environment`) the asset is rendered on
+    black and that map is composited behind it: the photo's surroundings are then not counted as the
+    asset's error, and what remains is the reconstruction, bake and quantization inside the box."""
+    from vitrina.asset import read_asset
+    from vitrina.player import PlayerScene, RenderConfig
+
+    player = PlayerScene.from_asset(read_asset(asset))
+    names = scene.frame_names()
+    rows = []
+    for i in list(frames)[:config.max_holdout]:
+        i = int(i)
+        truth = scene.load_image(i)
+        if background is None:
+            out = player.render(scene.cameras, i, RenderConfig())
+            render = out["rgb"]
+        else:
+            out = player.render(scene.cameras, i, RenderConfig(), background=np.zeros(3, np.float32))
+            _, dirs = scene.cameras.image_rays(i)
+            dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+            env = background(dirs.reshape(-1, 3)).reshape(truth.shape)
+            render = out["rgb"] + (1.0 - out["opacity"])[..., None] * env
+        stem = names[i]
+        strip = np.concatenate([truth, render, error_image(render, truth, config.error_gain)], 1)
+        _png(out_dir / f"heldout_{stem}.png", strip)
+        rows.append({"frame": stem, "image": f"{REPORT_DIR}/heldout_{stem}.png",
+                     "psnr": round(psnr(render, truth), 3), "ssim": round(ssim(render, truth), 4),
+                     "ms": round(out["seconds"] * 1000, 1), "samples_per_ray": round(float(out["samples"].mean()), 2),
+                     "size": [int(scene.cameras.width[i]), int(scene.cameras.height[i])]})
+    if not rows:
+        return {"frames": []}
+    return {"frames": rows, "psnr": round(float(np.mean([r["psnr"] for r in rows])), 3),
+            "ssim": round(float(np.mean([r["ssim"] for r in rows])), 4),
+            "ms_mean": round(float(np.mean([r["ms"] for r in rows])), 1),
+            "background": "the run's environment map, composited behind the asset" if background is not None
+            else "the asset's own background colour"}
+
+
+def turntable(asset: Path, out_dir: Path, config: ReportConfig) -> dict | None:
+    """``render --orbit`` to ``turntable.mp4``: the player's frame times on a headset-like orbit."""
+    if config.turntable_frames <= 0:
+        return None
+    from vitrina.asset import read_asset
+    from vitrina.player import orbit_cameras
+    from vitrina.player.output import render_asset
+
+    cams = orbit_cameras(read_asset(asset).box, config.turntable_frames, *config.turntable_size)
+    stems = [f"orbit_{k:03d}" for k in range(config.turntable_frames)]
+    summary = render_asset(asset, out_dir / "turntable.mp4", cams, stems, fps=config.fps, log=lambda *_: None)
+    return {"video": f"{REPORT_DIR}/turntable.mp4", "frames": summary["frames"], "size": list(config.turntable_size),
+            "ms_mean": summary["ms_mean"], "samples_per_ray_mean": summary["samples_per_ray_mean"]}
+
+
+def build_report(out: Path, scene_dir: Path, run_dir: Path, asset: Path, preset_assets: dict[str, Path],
+                 stages: dict, config: ReportConfig = ReportConfig(), bake: dict | None = None,
+                 extra: dict | None = None) -> dict:
+    """Write ``out/report.json`` and ``out/report.html`` (pictures in ``out/report/``); returns the JSON.
+
+    ``preset_assets``: preset name -> its baked asset (for the size table); ``stages``: name -> status
+    and seconds; ``bake``: the bake report of ``asset`` (error control, pruning); ``extra``: more
+    top-level entries (``waiting``: what later parts will add)."""
+    from vitrina.datasets import load
+
+    out = Path(out)
+    pictures = out / REPORT_DIR
+    pictures.mkdir(parents=True, exist_ok=True)
+    capture_path = Path(scene_dir) / "capture_report.json"
+    capture = json.loads(capture_path.read_text()) if capture_path.exists() else None
+    run_config = json.loads((Path(run_dir) / "config.json").read_text())
+    summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    field_metrics_path = Path(run_dir) / "renders" / "metrics.json"
+    field_metrics = json.loads(field_metrics_path.read_text()) if field_metrics_path.exists() else None
+    scene = load(scene_dir)
+    holdout = run_config["holdout_frames"]
+    if not holdout:
+        raise VitrinaError("the run has no held-out views: the report needs some (train with a holdout)")
+    report = {
+        "capture": None if capture is None else {
+            "counts": capture["counts"], "sfm": capture["sfm"],
+            "images": [{k: im.get(k) for k in ("name", "status", "reason", "sharpness_relative")}
+                       for im in capture["images"]]},
+        "training": training_curves(Path(run_dir) / "metrics.jsonl", pictures) | {
+            "train_frames": len(run_config["train_frames"]), "holdout_frames": len(holdout),
+            "summary": summary},
+        "held_out": {
+            "field": None if field_metrics is None else {"psnr": field_metrics["psnr"], "ssim": field_metrics["ssim"],
+                                                         "lpips": field_metrics["lpips"],
+                                                         "frames": len(field_metrics["frames"])},
+            "asset": held_out_views(asset, scene, holdout, pictures, config, environment(run_dir))},
+        "assets": {name: {"path": str(path), "bytes": Path(path).stat().st_size} for name, path in preset_assets.items()},
+        "bake": {k: v for k, v in (bake or {}).items() if k in ("error_control", "pruning", "seconds")},
+        "turntable": turntable(asset, pictures, config),
+        "stages": stages,
+        "config": asdict(config),
+    } | (extra or {})
+    _atomic_text(out / "report.json", json.dumps(report, indent=2))
+    _atomic_text(out / "report.html", render_html(report))
+    return report
+
+
+def _table(rows: list[list], header: list[str]) -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _fmt(value, digits: int = 2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) else f"{value:.{digits}f}"
+    return str(value)
+
+
+def render_html(report: dict) -> str:
+    """One self-contained page (pictures by relative path) from the report's JSON."""
+    parts = ["<!doctype html><meta charset='utf-8'><title>vitrina report</title>",
+             "<style>body{font:14px system-ui,sans-serif;margin:24px;max-width:1100px}"
+             "table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}"
+             "img,video{max-width:100%}h2{margin-top:28px}</style>", "<h1>vitrina report</h1>"]
+    cap = report.get("capture")
+    parts.append("<h2>Capture</h2>")
+    if cap:
+        c = cap["counts"]
+        parts.append(f"<p>{c['registered']} of {c['images']} photos registered, {c['dropped']} dropped by the checks, "
+                     f"{c['not_registered']} not placed by SfM; {cap['sfm']['points']} points, reprojection error "
+                     f"{cap['sfm']['mean_reprojection_error_px']:.2f} px.</p>")
+        parts.append(_table([[im["name"], im["status"], im["reason"] or "", _fmt(im["sharpness_relative"])]
+                             for im in cap["images"]], ["photo", "status", "why", "sharpness / median"]))
+    else:
+        parts.append("<p>No capture report: the scene did not come from <code>vitrina process</code>.</p>")
+    tr = report["training"]
+    parts.append("<h2>Training</h2>")
+    parts.append(f"<p>{tr['train_frames']} training views, {tr['holdout_frames']} held out; "
+                 f"{tr['summary']['steps']} steps in {_fmt(float(tr['summary']['seconds']), 0)} s of training.</p>")
+    for key in ("psnr", "loss"):
+        if key in tr.get("plots", {}):
+            parts.append(f"<img src='{tr['plots'][key]}' alt='{key} against time'>")
+    held = report["held_out"]
+    parts.append("<h2>Metrics (held-out views)</h2>")
+    rows = []
+    if held["field"]:
+        rows.append(["trained field", _fmt(held["field"]["psnr"]), _fmt(held["field"]["ssim"], 4),
+                     held["field"]["frames"], held["field"]["lpips"]])
+    a = held["asset"]
+    if a["frames"]:
+        rows.append(["baked asset (player)", _fmt(a["psnr"]), _fmt(a["ssim"], 4), len(a["frames"]), "-"])
+    parts.append(_table(rows, ["what", "PSNR, dB", "SSIM", "views", "LPIPS"]))
+    bake = report.get("bake") or {}
+    if bake.get("error_control"):
+        parts.append(f"<p>Bake: PSNR of the asset's level 0 against the field {bake['error_control']['psnr_after']} dB "
+                     f"(check views); pruning threshold {_fmt(bake['pruning']['sigma_th'], 3)}.</p>")
+    if a["frames"]:
+        parts.append(f"<p>Asset renders use {html.escape(a['background'])}. "
+                     f"Ground truth | asset render | error (x {report['config']['error_gain']:g}):</p>")
+    for f in a["frames"]:
+        parts.append(f"<p>{html.escape(f['frame'])}: PSNR {f['psnr']:.2f} dB, SSIM {f['ssim']:.3f}, "
+                     f"{f['ms']:.0f} ms, {f['samples_per_ray']:.1f} samples/ray<br><img src='{f['image']}'></p>")
+    parts.append("<h2>Asset size per preset</h2>")
+    parts.append(_table([[name, f"{v['bytes'] / 2 ** 20:.2f} MiB", v["path"]] for name, v in report["assets"].items()],
+                        ["preset", "size", "file"]))
+    parts.append("<h2>Player frame times (CPU reference player)</h2>")
+    timing = []
+    if a["frames"]:
+        size = a["frames"][0]["size"]
+        timing.append([f"held-out views {size[0]}x{size[1]}", _fmt(a["ms_mean"], 0),
+                       _fmt(float(np.mean([f["samples_per_ray"] for f in a["frames"]])), 1)])
+    tt = report.get("turntable")
+    if tt:
+        timing.append([f"turntable {tt['size'][0]}x{tt['size'][1]}", _fmt(tt["ms_mean"], 0),
+                       _fmt(tt["samples_per_ray_mean"], 1)])
+    parts.append(_table(timing, ["views", "ms/frame", "samples/ray"]))
+    if tt:
+        parts.append(f"<h2>Turntable</h2><video src='{tt['video']}' controls loop autoplay muted></video>")
+    if report.get("waiting"):
+        parts.append("<h2>Not in this report yet</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>"
+                                                                     for w in report["waiting"]) + "</ul>")
+    parts.append("<h2>Stages</h2>")
+    parts.append(_table([[name, s.get("status"), _fmt(s.get("seconds"), 1)] for name, s in report["stages"].items()],
+                        ["stage", "status", "seconds"]))
+    return "\n".join(parts)

@@ -1,0 +1,148 @@
+"""GLB meshes and PLY point clouds from a density volume.
+
+GLB: marching cubes (scikit-image) on density at ``surface`` times the density of solid matter (the
+99.9th percentile of the samples): a trained grid's density is a blurred step, and its half-maximum
+is where the surface is however far training went (a fixed absolute level either misses a softly
+trained field or bloats a crisp one). Vertex colours from the volume (density-weighted), floaters below
+``min_component`` of the triangles dropped and the rest simplified to ``faces`` triangles (open3d
+quadric decimation), written by trimesh. glTF is +Y up and metres; vitrina's scenes are +Z up, so
+the mesh is turned (x, y, z) -> (x, z, -y) and scaled by nothing (one scene unit = one metre).
+
+PLY: the samples denser than the same iso-level, as points with their colour and density, in
+vitrina's own frame (+Z up; PLY has no convention).
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vitrina.errors import VitrinaError
+from vitrina.export.volume import DensityVolume, load_volume
+
+FORMATS = ("glb", "ply")
+SOLID_PERCENTILE = 99.9  # of the samples: the density inside solid matter, robust to a few hot voxels
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # row vectors: p @ M.T
+
+
+@dataclass
+class ExportConfig:
+    format: str = "glb"  # "glb" (mesh) or "ply" (point cloud)
+    faces: int = 200_000  # GLB: triangles after simplification (a WebXR page stays fluid below ~500k)
+    surface: float = 0.5  # iso-level as a share of the density of solid matter (99.9th percentile)
+    iso: float | None = None  # an explicit iso density per scene unit (overrides ``surface``)
+    level: int = 0  # asset LOD level to export (0: finest)
+    min_component: float = 0.01  # GLB: drop connected pieces with fewer than this share of the triangles
+    max_points: int = 2_000_000  # PLY: keep at most this many points (evenly strided)
+
+    def __post_init__(self):
+        if self.format not in FORMATS:
+            raise VitrinaError(f"unknown export format '{self.format}'; choose one of: {', '.join(FORMATS)}")
+        if self.faces < 4:
+            raise VitrinaError(f"--faces {self.faces}: give at least 4 triangles")
+        if not 0 < self.surface < 1:
+            raise VitrinaError(f"--surface {self.surface}: give a value between 0 and 1")
+
+
+def iso_density(volume: DensityVolume, config: ExportConfig) -> float:
+    """Density per scene unit of the surface: ``surface`` x the 99.9th percentile, unless ``iso`` is given."""
+    if config.iso is not None:
+        return float(config.iso)
+    return config.surface * float(np.percentile(volume.sigma, SOLID_PERCENTILE))
+
+
+def mesh_from_volume(volume: DensityVolume, config: ExportConfig, log=print):
+    """(vertices (V, 3) world, faces (F, 3) int, colours (V, 3) in [0, 1], iso density)."""
+    import open3d as o3d
+    from skimage.measure import marching_cubes
+
+    iso = iso_density(volume, config)
+    if not volume.sigma.max() > iso:
+        raise VitrinaError(f"no density reaches the iso-level {iso:.3g}: lower --surface or give --iso "
+                           f"(the largest density is {volume.sigma.max():.3g})")
+    verts, faces, _, _ = marching_cubes(volume.sigma, level=iso, spacing=tuple(volume.spacing))
+    verts = verts + volume.origin
+    log(f"  marching cubes at density {iso:.3g}: {len(verts)} vertices, {len(faces)} triangles")
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(faces))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(volume.colour_at(verts))
+    clusters, sizes, _ = (np.asarray(x) for x in mesh.cluster_connected_triangles())
+    small = sizes[clusters] < config.min_component * len(faces)
+    if small.any():
+        mesh.remove_triangles_by_mask(small)
+        mesh.remove_unreferenced_vertices()
+        log(f"  dropped {int((sizes < config.min_component * len(faces)).sum())} floaters "
+            f"({int(small.sum())} triangles)")
+    if len(mesh.triangles) > config.faces:
+        mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=config.faces)
+        mesh.remove_degenerate_triangles()
+        mesh.remove_unreferenced_vertices()
+        log(f"  simplified to {len(mesh.triangles)} triangles")
+    return (np.asarray(mesh.vertices), np.asarray(mesh.triangles), np.clip(np.asarray(mesh.vertex_colors), 0, 1),
+            iso)
+
+
+def _atomic(out: Path, write) -> None:
+    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> None:
+    """A binary glTF of one mesh with per-vertex RGBA colours, turned +Y up."""
+    import trimesh
+
+    rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], 1).astype(np.uint8)
+    mesh = trimesh.Trimesh(vertices @ Z_UP_TO_Y_UP.T, faces, vertex_colors=rgba, process=False)
+    _atomic(out, lambda tmp: mesh.export(tmp, file_type="glb"))
+
+
+def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.ndarray) -> None:
+    """A binary PLY point cloud: x, y, z (float32), red, green, blue (uint8), density (float32)."""
+    from plyfile import PlyData, PlyElement
+
+    rows = np.empty(len(points), [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
+                                  ("blue", "u1"), ("density", "f4")])
+    for k, name in enumerate("xyz"):
+        rows[name] = points[:, k]
+    for k, name in enumerate(("red", "green", "blue")):
+        rows[name] = np.round(colours[:, k] * 255)
+    rows["density"] = density
+    _atomic(out, lambda tmp: PlyData([PlyElement.describe(rows, "vertex")]).write(str(tmp)))
+
+
+def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overwrite: bool = False,
+           log=print) -> dict:
+    """``vitrina export``: an asset or run -> ``out`` (.glb or .ply); returns what was written."""
+    source, out = Path(source), Path(out)
+    if out.exists() and not overwrite:
+        raise VitrinaError(f"{out} exists; choose another name or pass --overwrite")
+    if out.suffix.lower() != f".{config.format}":
+        raise VitrinaError(f"{out}: a {config.format} export needs a .{config.format} file name")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    volume = load_volume(source, config.level)
+    log(f"  {source}: {'x'.join(map(str, volume.sigma.shape))} samples, spacing {volume.spacing.min():.4g}")
+    report = {"source": str(source), "out": str(out), "format": config.format}
+    if config.format == "glb":
+        vertices, faces, colours, iso = mesh_from_volume(volume, config, log)
+        write_glb(out, vertices, faces, colours)
+        report.update(vertices=int(len(vertices)), faces=int(len(faces)), up="+y (glTF); vitrina +z -> glTF +y")
+        world = vertices
+    else:
+        iso = iso_density(volume, config)
+        index = np.argwhere(volume.sigma > iso)
+        if not len(index):
+            raise VitrinaError(f"no density reaches {iso:.3g}: lower --surface or give --iso")
+        index = index[::max(1, -(-len(index) // config.max_points))]
+        world = volume.points(index)
+        write_ply(out, world, volume.rgb[tuple(index.T)], volume.sigma[tuple(index.T)])
+        report.update(points=int(len(world)), up="+z (vitrina's frame)")
+    report.update(iso_density=round(iso, 4), bounds=[world.min(0).round(4).tolist(), world.max(0).round(4).tolist()],
+                  bytes=out.stat().st_size, seconds=round(time.perf_counter() - start, 2))
+    return report

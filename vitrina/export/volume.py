@@ -1,0 +1,100 @@
+"""A dense density + colour volume read from an asset or a trained run: what the exporters mesh."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vitrina.errors import VitrinaError
+
+
+@dataclass
+class DensityVolume:
+    """Samples on a regular grid: sample ``(i, j, k)`` sits at world ``origin + (i, j, k) * spacing``.
+
+    ``sigma: (X, Y, Z)`` density per scene unit; ``rgb: (X, Y, Z, 3)`` colour in [0, 1];
+    ``spacing: (3,)`` scene units between samples; ``box: (2, 3)`` the scene box (world).
+    """
+
+    sigma: np.ndarray
+    rgb: np.ndarray
+    origin: np.ndarray
+    spacing: np.ndarray
+    box: np.ndarray
+
+    def points(self, index: np.ndarray) -> np.ndarray:
+        """Grid coordinates ``(P, 3)`` (fractional allowed) -> world points ``(P, 3)``."""
+        return self.origin + np.asarray(index, np.float64) * self.spacing
+
+    def colour_at(self, points: np.ndarray) -> np.ndarray:
+        """Colour ``(P, 3)`` at world ``points (P, 3)``, trilinear and density-weighted: the colour a ray
+        crossing there sees. Plain trilinear colour would mix in the arbitrary colour of empty
+        voxels next to a surface, and surfaces are exactly where exports put their vertices."""
+        from scipy.ndimage import map_coordinates
+
+        coords = ((np.asarray(points, np.float64) - self.origin) / self.spacing).T
+        weight = map_coordinates(self.sigma, coords, order=1, mode="nearest")
+        rgb = np.stack([map_coordinates(self.sigma * self.rgb[..., c], coords, order=1, mode="nearest")
+                        for c in range(3)], -1)
+        return np.clip(rgb / np.maximum(weight, 1e-12)[:, None], 0.0, 1.0)
+
+
+def volume_from_asset(path: Path, level: int = 0) -> DensityVolume:
+    """The voxels of LOD ``level`` of a ``.vitrina`` asset, cropped to its stored bricks (plus one empty
+    voxel around them, so surfaces close there)."""
+    from vitrina.asset import read_asset
+    from vitrina.player import dequantize_level
+
+    asset = read_asset(path)
+    levels = asset.static.levels
+    if not 0 <= level < len(levels):
+        raise VitrinaError(f"--level {level}: this asset has levels 0 to {len(levels) - 1}")
+    lv = dequantize_level(levels[level])
+    b = lv.brick_size
+    stored = np.argwhere(lv.indirection >= 0)
+    if not len(stored):
+        raise VitrinaError(f"{path}: level {level} stores no bricks; there is nothing to export")
+    lo, hi = stored.min(0), stored.max(0) + 1  # brick range
+    shape = tuple((hi - lo) * b + 2)
+    sigma = np.zeros(shape, np.float32)
+    rgb = np.zeros(shape + (3,), np.float32)
+    for brick in stored:
+        voxels = lv.rgba[lv.indirection[tuple(brick)]].reshape(b, b, b, 4)
+        at = tuple(slice(1 + (c - o) * b, 1 + (c - o + 1) * b) for c, o in zip(brick, lo))
+        sigma[at], rgb[at] = voxels[..., 3], voxels[..., :3]
+    vs = lv.voxel_size
+    # voxel values sit at voxel centres; index 0 of the crop is the padding voxel before brick lo
+    origin = lv.origin + (lo * b - 1 + 0.5) * vs
+    return DensityVolume(sigma, rgb, origin, np.full(3, vs), np.asarray(asset.box, np.float64))
+
+
+@torch.no_grad()
+def volume_from_run(run: Path, chunk: int = 1 << 20) -> DensityVolume:
+    """The field of a run folder (or a field ``.pt``) sampled at its own grid vertices."""
+    from vitrina.train.checkpoint import load_field
+
+    field, _, _ = load_field(run)
+    r = field.resolution
+    box = field.box.numpy().astype(np.float64)
+    spacing = (box[1] - box[0]) / (r - 1)
+    ticks = [np.arange(r) for _ in range(3)]
+    index = np.stack(np.meshgrid(*ticks, indexing="ij"), -1).reshape(-1, 3)
+    points = torch.from_numpy((box[0] + index * spacing).astype(np.float32))
+    sigma = np.empty(len(points), np.float32)
+    rgb = np.empty((len(points), 3), np.float32)
+    for a in range(0, len(points), chunk):
+        d, c = field.query(points[a:a + chunk])  # diffuse colour: exports have no view direction
+        sigma[a:a + chunk], rgb[a:a + chunk] = d.numpy(), c.numpy()
+    return DensityVolume(sigma.reshape(r, r, r), rgb.reshape(r, r, r, 3), box[0], spacing, box)
+
+
+def load_volume(source: Path, level: int = 0) -> DensityVolume:
+    """An asset (``.vitrina``) or a run folder / field ``.pt``."""
+    source = Path(source)
+    if not source.exists():
+        raise VitrinaError(f"{source} does not exist: give a .vitrina asset or a run folder from vitrina train")
+    if source.is_file() and source.suffix == ".vitrina":
+        return volume_from_asset(source, level)
+    return volume_from_run(source)
