@@ -7,9 +7,9 @@ Protocols (shared/data/README.md):
 - dtu: DTU scan65 at 400x300, 20 views spread over the 49, evaluated on the other 29 inside the mask;
 - fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test).
 Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
-poses fixed, outlier filter + Poisson surface -> dense initialisation and depth prior (L_geo), and
-semantic weights where the data has masks (DTU). "off" = an empty, fully occupied start, no L_geo,
-uniform L_app. Every ~``--probe-seconds`` of training, two held-out views are scored (not counted as
+poses fixed, outlier filter + Poisson surface -> dense initialisation, and semantic weights where
+the data has masks (DTU); the depth prior L_geo is off by default (see README). "off" = an empty,
+fully occupied start, uniform L_app. Every ~``--probe-seconds`` of training, two held-out views are scored (not counted as
 training time), which gives the "time to reach the priors-off final PSNR" of the ablation.
 Prints a table and writes bench/results/static.json.
 """

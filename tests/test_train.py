@@ -65,7 +65,7 @@ def test_initialisation_from_dense_points_lowers_the_first_loss(data_dir):
 
 
 def test_semantic_weights_and_depth_prior_reach_the_rays(small_scene):
-    trainer = _trainer(small_scene)
+    trainer = _trainer(small_scene, depth_prior=True)
     masks = np.concatenate([small_scene.load_mask(i).reshape(-1) for i in trainer.train_frames])
     expected = np.array([0.1, 0.2, 0.7], np.float32)[masks]
     assert np.array_equal(trainer.rays.weight.numpy(), expected)

@@ -84,7 +84,10 @@ class TrainConfig:
     points: str = "auto"
     geometry_prior: bool = True  # densify the points by Poisson (False: the sparse points alone)
     prior: GeometryPriorConfig = dataclass_field(default_factory=GeometryPriorConfig)
-    depth_prior: bool = True  # L_geo (needs the geometry prior)
+    # L_geo (needs the geometry prior). Off by measurement: lego-20 after 1000 steps, held-out PSNR
+    # 20.38 without it, 18.40 with the SfM points' depth (the 280 points a white-background lego
+    # gives are ~0.03 units off, a quantisation step of its depth, and too few to shape a surface)
+    depth_prior: bool = False
     # L_geo weight of the Poisson surface's depth (the SfM points' own depth: 1). 0 by measurement:
     # lego-20, 400 steps, held-out PSNR 18.55 without L_geo, 18.29 with the points' depth, 16.06 with
     # the surface's at 0.2 too (280 points give a blob with ~0.1 units median depth error)
