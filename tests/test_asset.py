@@ -151,8 +151,10 @@ def test_fuzzed_files_never_crash_or_hang():
     camera = Cameras(look_at(np.array([2.5, 1.0, 1.5]), np.zeros(3))[None], 12.0, 12.0, 6.0, 6.0, 12, 12)
     weird = [0, -1, 1, 2 ** 31, -2 ** 40, 1e308, -1e-308, 0.5, "8", None, [], {}, True, [1, 2, 3]]
     outcomes = {"refused": 0, "rendered": 0}
-    start = time.perf_counter()
+    PlayerScene.from_asset(parse_asset(data, "clean.vitrina")).render(camera, 0, RenderConfig())  # compile first
+    slowest = 0.0
     for trial in range(300):
+        start = time.perf_counter()
         kind = trial % 4
         if kind == 0:  # flip a few bytes anywhere
             buf = bytearray(data)
@@ -191,5 +193,7 @@ def test_fuzzed_files_never_crash_or_hang():
         out = scene.render(camera, 0, RenderConfig())
         assert out["rgb"].shape == (12, 12, 3)
         outcomes["rendered"] += 1
-    assert time.perf_counter() - start < 60, "the reader or player hangs on some input"
+        slowest = max(slowest, time.perf_counter() - start)
+    # a 12x12 render of a 2-level asset takes milliseconds: seconds would mean a runaway march
+    assert slowest < 5.0, f"the reader or player hangs on some input ({slowest:.1f} s for one file)"
     assert outcomes["refused"] > 100 and outcomes["rendered"] > 20, outcomes
