@@ -5,7 +5,9 @@
 Protocols (shared/data/README.md):
 - lego: Blender lego, train frames 0:100:5 (20 views), every 8th test frame, whole image;
 - dtu: DTU scan65 at 400x300, 20 views spread over the 49, evaluated on the other 29 inside the mask;
-- fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test).
+- fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test);
+- synth: the built-in watch scene, 20 views at 400x300, 6 held-out views, scored inside the product
+  and stand masks (``--semantic-ablation`` adds a run with uniform L_app weights).
 Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
 poses fixed, outlier filter + Poisson surface -> dense initialisation, and semantic weights where
 the data has masks (DTU); the depth prior L_geo is off by default (see README). "off" = an empty,
@@ -49,7 +51,14 @@ def fern():
     return scene, scene.splits["train"], scene.splits["test"], False
 
 
-PROTOCOLS = {"lego": lego, "dtu": dtu, "fern": fern}
+def synth():
+    from vitrina.synth import SynthConfig, render_static
+
+    scene = render_static(SynthConfig(product="watch", width=400, height=300, n_views=20, n_test=6, seed=5))
+    return scene, scene.splits["train"], scene.splits["test"], True  # scored on the product and stand
+
+
+PROTOCOLS = {"lego": lego, "dtu": dtu, "fern": fern, "synth": synth}
 
 
 def score(trainer, scene, frames, in_mask: bool) -> tuple[float, float]:
@@ -62,13 +71,15 @@ def score(trainer, scene, frames, in_mask: bool) -> tuple[float, float]:
     return float(np.mean(ps)), float(np.mean(ss))
 
 
-def run(name: str, priors: bool, budget: float, probe_seconds: float) -> dict:
+def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = True) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
         scene.points = None  # LLFF ships points of all 20 images: "off" must not use them
-    config = TrainConfig(budget_minutes=budget, points="triangulate") if priors else TrainConfig(
-        budget_minutes=budget, init_from_points=False, depth_prior=False, semantic_weights=None)
+    config = TrainConfig(budget_minutes=budget, points="triangulate" if name != "synth" else "auto") if priors \
+        else TrainConfig(budget_minutes=budget, init_from_points=False, depth_prior=False, semantic_weights=None)
+    if not semantic:
+        config.semantic_weights = None
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
     probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
@@ -83,6 +94,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float) -> dict:
     final_psnr, final_ssim = score(trainer, scene, test, in_mask)
     probes.append((round(fit["seconds"], 1), score(trainer, scene, probe_frames, in_mask)[0]))
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
+            "semantic": config.semantic_weights is not None,
             "notes": trainer.notes, "psnr": final_psnr, "ssim": final_ssim, "train_s": round(fit["seconds"], 1),
             "steps": fit["steps"], "converged_at": fit["converged_at"], "load_s": round(load_s, 1),
             "loss_step0": trainer.initial_loss, "probes": probes,
@@ -101,19 +113,24 @@ def main() -> None:
     parser.add_argument("--datasets", default="lego,dtu,fern", help="comma list of: " + ", ".join(PROTOCOLS))
     parser.add_argument("--priors", choices=["on", "off", "both"], default="both")
     parser.add_argument("--probe-seconds", type=float, default=30.0)
+    parser.add_argument("--semantic-ablation", action="store_true",
+                        help="with priors on, also train with uniform L_app weights (issue 5's comparison)")
     args = parser.parse_args()
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            rows.append(run(name, priors, args.budget_minutes, args.probe_seconds))
-            r = rows[-1]
+            new = [run(name, priors, args.budget_minutes, args.probe_seconds)]
+            if priors and args.semantic_ablation:
+                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=False))
+            rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
-            reach = time_to_reach(r["probes"], off["probes"][-1][1]) if off and r is not off else None
-            r["time_to_off_final_s"] = reach
-            print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3}  PSNR {r['psnr']:6.2f}  "
-                  f"SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
-                  f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
-                  f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
+            for r in new:
+                reach = time_to_reach(r["probes"], off["probes"][-1][1]) if off and r is not off else None
+                r["time_to_off_final_s"] = reach
+                print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3} semantic {r['semantic']!s:5} "
+                      f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
+                      f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
+                      f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
     RESULTS.mkdir(exist_ok=True)
     out = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "load_avg": os.getloadavg(),
            "budget_minutes": args.budget_minutes, "rows": rows}
