@@ -13,7 +13,6 @@ vitrina's own frame (+Z up; PLY has no convention).
 """
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from vitrina.errors import VitrinaError
 from vitrina.export.volume import DensityVolume, load_volume
+from vitrina.player.output import atomic_write
 
 FORMATS = ("glb", "ply")
 SOLID_PERCENTILE = 99.9  # of the samples: the density inside solid matter, robust to a few hot voxels
@@ -84,22 +84,13 @@ def mesh_from_volume(volume: DensityVolume, config: ExportConfig, log=print):
             iso)
 
 
-def _atomic(out: Path, write) -> None:
-    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> None:
     """A binary glTF of one mesh with per-vertex RGBA colours, turned +Y up."""
     import trimesh
 
     rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], 1).astype(np.uint8)
     mesh = trimesh.Trimesh(vertices @ Z_UP_TO_Y_UP.T, faces, vertex_colors=rgba, process=False)
-    _atomic(out, lambda tmp: mesh.export(tmp, file_type="glb"))
+    atomic_write(out, lambda tmp: mesh.export(tmp, file_type="glb"))
 
 
 def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.ndarray) -> None:
@@ -113,7 +104,7 @@ def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.nd
     for k, name in enumerate(("red", "green", "blue")):
         rows[name] = np.round(colours[:, k] * 255)
     rows["density"] = density
-    _atomic(out, lambda tmp: PlyData([PlyElement.describe(rows, "vertex")]).write(str(tmp)))
+    atomic_write(out, lambda tmp: PlyData([PlyElement.describe(rows, "vertex")]).write(str(tmp)))
 
 
 def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overwrite: bool = False,

@@ -16,7 +16,7 @@ from vitrina.player.cameras import cameras_from_json, orbit_cameras
 from vitrina.player.scene import PlayerScene, RenderConfig
 
 
-def _atomic(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     """Write through ``write(tmp_path)`` to a temporary name beside ``path``, then rename."""
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
@@ -102,7 +102,7 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
         if video:
             frames.append(image)
         else:
-            _atomic(out / f"{stems[k]}.png", lambda p, im=image: Image.fromarray(im).save(p, format="PNG"))
+            atomic_write(out / f"{stems[k]}.png", lambda p, im=image: Image.fromarray(im).save(p, format="PNG"))
         records.append(record)
         log(f"  {stems[k]}: {record['ms']:.0f} ms, {record['samples_per_ray']:.1f} samples/ray"
             + (f", PSNR {record['psnr']:.2f} dB" if "psnr" in record else ""))
@@ -115,7 +115,7 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
     if ground_truth is not None:
         summary["psnr_mean"] = round(float(np.mean([r["psnr"] for r in records])), 3)
     if not video:
-        _atomic(out / "render.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+        atomic_write(out / "render.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     return summary
 
 
@@ -133,4 +133,4 @@ def _write_mp4(path: Path, frames: list[np.ndarray], fps: int) -> None:
             for frame in frames:
                 writer.append_data(frame)
 
-    _atomic(path, write)
+    atomic_write(path, write)
