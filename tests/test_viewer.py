@@ -1,9 +1,11 @@
 """The web viewer in a real browser (Debian's chromium, headless, WebGL2 through SwiftShader, driven by
-Playwright) against the CPU player on a small lego asset; WebXR through Meta's emulator (iwer, Quest 3);
-and the server's path and binding rules, and `vitrina view` itself."""
+Playwright) against the CPU player on a small lego asset and on a tiny analytic asset with a dynamic
+object; WebXR through Meta's emulator (iwer, Quest 3); and the server's path and binding rules, and
+`vitrina view` itself."""
 import base64
 import http.client
 import json
+import math
 import shutil
 import signal
 import socket
@@ -16,10 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vitrina.asset import read_asset
+from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, read_asset, write_asset
 from vitrina.bake import BakeConfig, bake_run, psnr
+from vitrina.bake.bake import level_grid, quantize_level
 from vitrina.cli import main
-from vitrina.player import PlayerScene, cameras_from_json, orbit_cameras
+from vitrina.player import PlayerScene, SparseLevel, cameras_from_json, orbit_cameras
+from vitrina.player.dynamic import AnimatedScene
 from vitrina.train import TrainConfig
 from vitrina.train.run import train_run
 from vitrina.viewer import ASSET_URL, ViewerConfig, make_server
@@ -227,12 +231,132 @@ def test_unknown_object_kinds_are_listed_not_drawn(browser, lego_asset, tmp_path
             page.evaluate("() => window.vitrina.ready")
             shots.append(page.evaluate("camera => window.vitrina.renderCamera(camera)", camera))
             skipped = page.inner_text("#hud-skipped")
-            # the time controls exist, idle until dynamic objects are drawn (issue 8)
+            # the time controls exist, idle: a static asset has nothing to play
             idle = page.evaluate("() => ['time', 'play'].map((id) => document.getElementById(id).disabled)")
             page.close()
         assert errors == [] and idle == [True, True]
-    assert skipped == "not drawn yet: sparkles (particles)"
+    assert skipped == "not drawn: sparkles (particles)"
     assert shots[0]["rgba"] == shots[1]["rgba"]  # the static scene, byte for byte
+
+
+def analytic_level(fn, box, resolution: int, k: int, brick: int = 8):
+    """Level k of a bake at ``resolution`` of the density / colour function ``fn(points) -> (sigma, rgb)``
+    over ``box``, sampled at the voxel centres, empty bricks dropped, quantized as the bake does."""
+    vs, origin, dims, bricks = level_grid(np.asarray(box, np.float64), resolution, k, brick)
+    n = np.array(bricks) * brick
+    ijk = np.stack(np.meshgrid(*[np.arange(a) for a in n], indexing="ij"), -1)
+    sigma, rgb = fn(origin + (ijk + 0.5) * vs)
+    rgba = np.concatenate([rgb, np.where((ijk < dims).all(-1), sigma, 0.0)[..., None]], -1)
+    rgba = rgba.reshape(bricks[0], brick, bricks[1], brick, bricks[2], brick, 4).transpose(0, 2, 4, 1, 3, 5, 6)
+    rgba = rgba.reshape(*bricks, brick ** 3, 4)  # brick voxels x-major
+    keep = (rgba[..., 3] > 0).any(-1)
+    ind = np.full(bricks, -1, np.int32)
+    ind[keep] = np.arange(int(keep.sum()), dtype=np.int32)
+    return quantize_level(SparseLevel(vs, origin, dims, brick, ind, rgba[keep].astype(np.float32)), (5, 6, 5), 0.8)
+
+
+def _ramp(distance, width):  # 0 outside a solid, 1 inside, linear over ``width`` across its surface
+    return np.clip(distance / width + 0.5, 0, 1)
+
+
+def _stand(p):
+    """A checkered slab and a green pillar (which the dynamic object's region reaches)."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    slab = np.minimum(np.minimum(0.8 - np.abs(x), 0.8 - np.abs(y)), np.minimum(z + 0.95, -0.55 - z))
+    pillar = np.minimum(0.14 - np.hypot(x - 0.45, y - 0.45), np.minimum(z + 0.6, 0.25 - z))
+    checker = ((np.floor(2.5 * x) + np.floor(2.5 * y)) % 2)[..., None] > 0
+    rgb = np.where(checker, [0.85, 0.8, 0.7], [0.35, 0.3, 0.45])
+    return 40 * _ramp(np.maximum(slab, pillar), 0.1), np.where((pillar > -0.05)[..., None], [0.2, 0.6, 0.3], rgb)
+
+
+def _spinner(p):
+    """Object space: a patterned ball and a red nose on +x (so that turning shows)."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    ball = 0.3 - np.sqrt(x * x + y * y + z * z)
+    nose = np.minimum(np.minimum(0.15 - np.abs(x - 0.3), 0.08 - np.abs(y)), 0.08 - np.abs(z))
+    rgb = np.stack([0.5 + 0.4 * np.sin(9 * x + 1), 0.5 + 0.4 * np.cos(7 * y - 2 * z), 0.5 + 0.4 * np.sin(8 * z + 3 * x)], -1)
+    # 14 per object unit: see-through at the edges, so that density (and its / scale) shows in the picture
+    return 14 * _ramp(np.maximum(ball, nose), 0.05), np.where((nose > -0.03)[..., None], [0.9, 0.2, 0.1], rgb)
+
+
+def _rot_z(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def dynamic_asset(tmp_path_factory) -> Path:
+    """A tiny asset with a dynamic object, built directly (no training, deterministic, ~20 ms): a stand
+    of 2 levels (32^3, 16^3; the LOD band lies across the object from the test camera) and a spinner
+    (one canonical level, so static level 1 reads canonical level 0) placed by a similarity (scale 0.75,
+    25 degrees about z, a shift), 5 keyframes of displacement grids (7^3: turning 0 -> 1.4 rad and back
+    about z while bobbing), colour gains per keyframe, a region grid that cuts the ball's top off, and
+    loop_hz 0.5 (a 2 s clip)."""
+    box = ((-1.0,) * 3, (1.0,) * 3)
+    static = StaticObject([analytic_level(_stand, box, 32, k) for k in range(2)], [(2.9, 3.5)])
+    object_box = ((-0.5,) * 3, (0.5,) * 3)
+    canonical = [analytic_level(_spinner, object_box, 32, 0)]
+    grid_box = np.array([[-0.6] * 3, [0.6] * 3])
+    ticks = np.linspace(0, 1, 7)
+    vertices = grid_box[0] + np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), -1) * (grid_box[1] - grid_box[0])
+    # canonical = observed + Δ: a turn by a reads the canonical object turned back by a
+    grids = np.stack([vertices @ _rot_z(-a).T - vertices - [0, 0, h]
+                      for a, h in zip([0.0, 0.7, 1.4, 0.7, 0.0], [0.0, 0.08, 0.0, -0.08, 0.0])])
+    lo, hi = grids.reshape(-1, 3).min(0), grids.reshape(-1, 3).max(0)
+    codes = np.round((grids - lo) / (hi - lo) * 255).astype(np.uint8)
+    region = np.ones((6, 6, 6), np.uint8)
+    region[:, :, 4:] = 0  # the object exists only below z = 0.22 (object units): the ball's cap is cut off
+    gain = np.array([[1, 1, 1], [1.3, 0.9, 0.8], [0.8, 1.1, 1.3], [1.2, 1.2, 0.9], [1, 1, 1]], np.float32)
+    deformation = Deformation(tuple(map(tuple, grid_box)), codes, tuple(lo), tuple(hi), ((-0.65,) * 3, (0.65,) * 3),
+                              region, gain)
+    transform = np.eye(4)
+    transform[:3, :3] = 0.75 * _rot_z(math.radians(25))
+    transform[:3, 3] = [0.05, -0.1, 0.0]
+    spinner = DynamicObject(canonical, [], object_box, deformation, (0.0, 2.0), 0.5, "spinner", tuple(transform.ravel()))
+    path = tmp_path_factory.mktemp("dynamic") / "spinner.vitrina"
+    write_asset(path, Asset(box, (1.0, 1.0, 1.0), static, dynamic=[spinner]))
+    return path
+
+
+def test_page_animates_dynamic_objects_as_the_player_does(browser, dynamic_asset):
+    asset = read_asset(dynamic_asset)
+    animated = AnimatedScene(asset)
+    cams = orbit_cameras(asset.box, 1, 64, 64, elevation_deg=25, distance=3.2)
+    times = (0.3, 1.1)  # clip times 0.15 and 0.55: between keyframes 0-1 and 2-3
+    refs = {t: animated.render(cams, 0, seconds=t) for t in times}
+    with Served(dynamic_asset) as server:
+        page, errors = open_page(browser, server.url + "?scale=1")
+        assert page.evaluate("() => window.vitrina.ready") is True
+        controls = page.evaluate("() => ['time', 'play'].map((id) => document.getElementById(id).disabled)")
+        shots = {}
+        for t in (*times, times[0] + 2.0):  # the last: one loop later, the first time's picture again
+            shots[t] = page.evaluate("([camera, t]) => { window.vitrina.viewer.setTime(t); "
+                                     "return window.vitrina.renderCamera(camera); }", [camera_json(cams, 0), t])
+        hud = page.inner_text("#hud-time")
+        page.click("#play")  # the clock runs: frames advance the time
+        page.wait_for_function("() => window.vitrina.viewer.time > 2.4")
+        page.click("#play")
+        paused = page.evaluate("() => [window.vitrina.viewer.playing, document.getElementById('play').textContent]")
+        page.close()
+    assert errors == []
+    assert controls == [False, False] and paused == [False, "Play"]
+    assert hud.startswith(f"{times[0] + 2.0:.2f} s (15%")
+    images = {t: image_of(shot) for t, shot in shots.items()}
+    for t in times:
+        assert object_fraction(images[t], asset.background) > 0.2
+        # measured 62.2 dB at both times (SwiftShader's float32 against the player's float64, largest
+        # pixel difference 0.002). The bound is well above 30 dB because a viewer that gets one rule
+        # wrong still measured 30-41 dB here: no division by the scale 41, no gain 38, every region
+        # brick counted as stored 36, no region grid 30-34, canonical level k instead of min(k, 0) 33,
+        # no interpolation between keyframes 30.
+        assert psnr(images[t], refs[t]["rgb"]) >= 50.0, t
+        # skipping counts the region's voxels as occupied at every time: never fewer samples than the
+        # player, whose merged levels hold the object only where it is now (measured 10.7 vs 8.7)
+        assert shots[t]["samplesPerRay"] >= 0.99 * float(refs[t]["samples"].mean())
+    # the time is not ignored: the two times' pictures differ far more than viewer and player do
+    # (measured 25.5 dB between the player's two pictures, and between the viewer's 1.1 s and them at 0.3 s)
+    assert psnr(refs[times[0]]["rgb"], refs[times[1]]["rgb"]) < 30.0
+    assert psnr(images[times[1]], refs[times[0]]["rgb"]) < 30.0
+    assert psnr(images[times[0] + 2.0], images[times[0]]) >= 50.0  # the clip loops (measured: identical bytes)
 
 
 def test_a_bad_file_shows_a_message(browser, lego_asset, tmp_path):

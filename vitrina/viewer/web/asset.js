@@ -1,5 +1,7 @@
 // Reading a .vitrina file (docs/asset-format.md) into typed-array views, with the checks that keep
-// every index the shader computes inside its texture. Mirrors vitrina/asset.py's parse_asset.
+// every index the shader computes inside its texture. Mirrors vitrina/asset.py's parse_asset: the
+// static object, and the dynamic objects (kind "dynamic": canonical levels, per-keyframe displacement
+// grids, region grid, transform, loop rate) that vitrina/player/dynamic.py animates.
 
 const MAGIC = 0x4e525456; // "VTRN" read as a little-endian uint32
 const VERSION = 1;
@@ -8,6 +10,10 @@ const CHUNK_BIN = 0x004e4942; // "BIN\0"
 const ALIGN = 16;
 const MAX_DIM = 4096;
 export const MAX_LEVELS = 8;
+export const MAX_DYNAMIC = 4; // dynamic objects drawn at once (the shader's uniform arrays)
+export const MAX_SLOTS = 16; // static levels + the canonical levels the dynamic objects read (ditto)
+const MAX_KEYFRAMES = 256;
+const MAX_DEFORMATION_DIM = 256;
 
 export class AssetError extends Error {}
 
@@ -40,7 +46,7 @@ function view(bin, views, index, Type, count, where) {
   return new Type(bin.buffer, bin.byteOffset + offset, count);
 }
 
-function level(d, bin, views, box, where) {
+function level(d, bin, views, box, where, boxName = 'the scene box') {
   check(d && typeof d === 'object', `${where} must be a JSON object`);
   const voxelSize = finite(d.voxel_size, `${where}.voxel_size`);
   check(voxelSize > 0, `${where}.voxel_size must be positive`);
@@ -55,7 +61,7 @@ function level(d, bin, views, box, where) {
   for (let i = 0; i < 3; i++) {
     const lo = origin[i], hi = origin[i] + dims[i] * voxelSize;
     check(lo <= box[0][i] + tol && hi >= box[1][i] - tol && hi - lo <= extent[i] + voxelSize + tol,
-          `${where} does not cover the scene box`);
+          `${where} does not cover ${boxName}`);
   }
   const nBricks = bricks[0] * bricks[1] * bricks[2];
   const brickCount = ints([d.brick_count], 1, `${where}.brick_count`, 0, nBricks)[0];
@@ -79,8 +85,79 @@ function level(d, bin, views, box, where) {
   };
 }
 
-// ArrayBuffer -> {box, background, levels (fine to coarse), bands, skipped (names of objects of
-// kinds this viewer does not draw yet)}; throws AssetError with one line naming the problem.
+function boxOf(v, where) {
+  check(Array.isArray(v) && v.length === 2, `${where} must be [min, max]`);
+  const b = v.map((c, i) => vec(c, 3, `${where}[${i}]`));
+  check(b[0].every((x, i) => x < b[1][i]), `${where} must have min < max on every axis`);
+  return b;
+}
+
+// An object's LOD levels (fine to coarse) covering `box`, and its bands: what static and dynamic
+// objects share (vitrina/asset.py's _static).
+function levelsOf(o, bin, views, box, where) {
+  check(Array.isArray(o.levels) && o.levels.length >= 1 && o.levels.length <= MAX_LEVELS,
+        `${where} needs 1 to ${MAX_LEVELS} levels`);
+  const boxName = where === 'static' ? 'the scene box' : `${where}.box`;
+  const levels = o.levels.map((d, k) => level(d, bin, views, box, `${where}.levels[${k}]`, boxName));
+  levels.forEach((lv, k) => {
+    check(Math.abs(lv.voxelSize / (levels[0].voxelSize * 2 ** k) - 1) < 1e-5, `${where}.levels[${k}].voxel_size must be 2^${k} times level 0's`);
+  });
+  check(Array.isArray(o.lod_bands) && o.lod_bands.length === levels.length - 1,
+        `${where}.lod_bands must hold ${levels.length - 1} [start, end] pairs`);
+  const bands = o.lod_bands.map((b, k) => vec(b, 2, `${where}.lod_bands[${k}]`));
+  const edges = bands.flat();
+  check(edges.every((e, i) => e >= 0 && (i === 0 || e >= edges[i - 1])), `${where}.lod_bands must be increasing`);
+  return { levels, bands };
+}
+
+// A dynamic object (docs/asset-format.md, "Dynamic objects"): {name, transform (object -> world,
+// 16 numbers row major), scale (cbrt of its 3x3's determinant), box, levels, timeRange, loopHz,
+// deformation: {keyframes, box, dims, displacement (Uint8Array K*DX*DY*DZ*3), displacementMin/Max,
+// regionBox, regionDims, region (Uint8Array GX*GY*GZ), gain (K triples, or null)}}.
+function dynamicObject(o, bin, views, where) {
+  check(typeof o.name === 'string', `${where}.name must be a string`);
+  const box = boxOf(o.box, `${where}.box`);
+  const { levels, bands } = levelsOf(o, bin, views, box, where);
+  const transform = vec(o.transform, 16, `${where}.transform`);
+  // the player maps world samples into the object by the inverse transform and divides density by
+  // the scale; a projective last row or a mirroring (det <= 0) has no meaning there
+  const [a, b, c, , d, e, f, , g, h, i] = transform;
+  const det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g);
+  check(transform.slice(12).every((v, k) => v === (k === 3 ? 1 : 0)) && det > 1e-12,
+        `${where}.transform must be a similarity s*R|t with s > 0 (last row 0 0 0 1)`);
+  const timeRange = vec(o.time_range, 2, `${where}.time_range`);
+  check(timeRange[0] < timeRange[1], `${where}.time_range must be increasing`);
+  const loopHz = finite(o.loop_hz, `${where}.loop_hz`);
+  check(loopHz >= 1e-6 && loopHz <= 1e3, `${where}.loop_hz ${loopHz} is outside [1e-6, 1000]`);
+  const w = `${where}.deformation`;
+  const df = o.deformation;
+  check(df && typeof df === 'object', `${w} must be a JSON object`);
+  check(df.type === 'displacement_grids', `${w}.type must be 'displacement_grids'`);
+  const keyframes = ints([df.keyframes], 1, `${w}.keyframes`, 1, MAX_KEYFRAMES)[0];
+  const dims = ints(df.dims, 3, `${w}.dims`, 2, MAX_DEFORMATION_DIM);
+  const regionDims = ints(df.region_dims, 3, `${w}.region_dims`, 1, MAX_DEFORMATION_DIM);
+  const displacementMin = vec(df.displacement_min, 3, `${w}.displacement_min`);
+  const displacementMax = vec(df.displacement_max, 3, `${w}.displacement_max`);
+  check(displacementMin.every((v, k) => v <= displacementMax[k]), `${w}: a displacement minimum exceeds its maximum`);
+  const count = keyframes * dims[0] * dims[1] * dims[2] * 3;
+  const displacement = view(bin, views, df.displacement, Uint8Array, count, `${w}.displacement`);
+  const region = view(bin, views, df.region, Uint8Array, regionDims[0] * regionDims[1] * regionDims[2], `${w}.region`);
+  let gain = null;
+  if (df.gain !== null) {
+    check(Array.isArray(df.gain) && df.gain.length === keyframes, `${w}.gain must be null or ${keyframes} triples`);
+    gain = df.gain.map((v, k) => vec(v, 3, `${w}.gain[${k}]`));
+    check(gain.flat().every((v) => v >= 0 && v <= 16), `${w}.gain must lie in [0, 16]`);
+  }
+  return {
+    name: o.name, transform, scale: Math.cbrt(det), box, levels, bands, timeRange, loopHz,
+    deformation: { keyframes, box: boxOf(df.box, `${w}.box`), dims, displacement, displacementMin, displacementMax,
+                   regionBox: boxOf(df.region_box, `${w}.region_box`), regionDims, region, gain },
+  };
+}
+
+// ArrayBuffer -> {box, background, levels (fine to coarse), bands, dynamic (dynamic objects, see
+// dynamicObject), skipped (names of objects this viewer does not draw: kinds it does not know, or
+// dynamic objects beyond what its shader holds)}; throws AssetError with one line naming the problem.
 export function parseAsset(buffer) {
   const bytes = new Uint8Array(buffer);
   const dv = new DataView(buffer);
@@ -124,32 +201,42 @@ export function parseAsset(buffer) {
   check(background.every((v) => v >= 0 && v <= 1), 'scene.background must lie in [0, 1]');
   check(Array.isArray(doc.objects), 'objects must be a list');
   let statics = null;
-  const skipped = [];
+  const skipped = [], dynamicJson = [];
   doc.objects.forEach((o, i) => {
     check(o && typeof o === 'object', `objects[${i}] must be a JSON object`);
-    if (o.kind !== 'static') {
-      // a kind this viewer does not know yet (issue 8's "dynamic"): listed, not drawn
+    if (o.kind === 'dynamic') {
+      dynamicJson.push([o, i]);
+    } else if (o.kind !== 'static') {
+      // a kind from a later format minor: listed, not drawn (readers skip kinds they do not know)
       skipped.push(`${o.name ?? i} (${o.kind})`);
-      return;
+    } else {
+      check(statics === null, 'more than one static object');
+      statics = o;
     }
-    check(statics === null, 'more than one static object');
-    statics = o;
   });
   check(statics !== null, 'no static object');
   const transform = vec(statics.transform, 16, 'static.transform');
   check(transform.every((v, i) => Math.abs(v - (i % 5 === 0 ? 1 : 0)) < 1e-6),
         'this viewer draws static objects in world space only (transform must be identity)');
-  check(Array.isArray(statics.levels) && statics.levels.length >= 1 && statics.levels.length <= MAX_LEVELS,
-        `the static object needs 1 to ${MAX_LEVELS} levels`);
-  const levels = statics.levels.map((d, k) => level(d, bin, views, box, `levels[${k}]`));
-  levels.forEach((lv, k) => {
-    check(Math.abs(lv.voxelSize / (levels[0].voxelSize * 2 ** k) - 1) < 1e-5, `levels[${k}].voxel_size must be 2^${k} times level 0's`);
-    check(lv.brickSize === levels[0].brickSize, 'this viewer needs the same brick size at every level');
-  });
-  check(Array.isArray(statics.lod_bands) && statics.lod_bands.length === levels.length - 1,
-        `lod_bands must hold ${levels.length - 1} [start, end] pairs`);
-  const bands = statics.lod_bands.map((b, k) => vec(b, 2, `lod_bands[${k}]`));
-  const edges = bands.flat();
-  check(edges.every((e, i) => e >= 0 && (i === 0 || e >= edges[i - 1])), 'lod_bands must be increasing');
-  return { box, background, levels, bands, skipped };
+  const { levels, bands } = levelsOf(statics, bin, views, box, 'static');
+  const brickSize = levels[0].brickSize;
+  check(levels.every((lv) => lv.brickSize === brickSize), 'this viewer needs the same brick size at every level');
+  // every dynamic object is validated (a bad one refuses the file, as the Python reader does); the
+  // shader holds MAX_DYNAMIC of them and MAX_SLOTS levels in all (static level k reads canonical
+  // level min(k, count - 1), so an object needs at most as many levels as the static object has)
+  const dynamic = [];
+  let slots = levels.length;
+  for (const [o, i] of dynamicJson) {
+    const obj = dynamicObject(o, bin, views, `objects[${i}]`);
+    check(obj.levels.every((lv) => lv.brickSize === brickSize),
+          `objects[${i}]: this viewer needs the static object's brick size (${brickSize}) at every level`);
+    obj.levels = obj.levels.slice(0, levels.length);
+    if (dynamic.length < MAX_DYNAMIC && slots + obj.levels.length <= MAX_SLOTS) {
+      dynamic.push(obj);
+      slots += obj.levels.length;
+    } else {
+      skipped.push(`${obj.name} (dynamic: this viewer draws ${MAX_DYNAMIC} objects and ${MAX_SLOTS} levels in all)`);
+    }
+  }
+  return { box, background, levels, bands, dynamic, skipped };
 }

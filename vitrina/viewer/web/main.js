@@ -1,6 +1,8 @@
 // The viewer page: load the asset (with progress), build the renderer, draw on demand on the desktop
 // (orbit / fly controls, dynamic resolution while moving, a full-resolution frame once still), or
-// per headset frame in VR. `window.vitrina` exposes rendering of given cameras for tests and benchmarks.
+// per headset frame in VR. Assets with dynamic objects get a time slider and play / pause: the clock
+// (seconds) drives every object, each looping at its own loop_hz, as `vitrina render` animates them.
+// `window.vitrina` exposes rendering of given cameras (at a given time) for tests and benchmarks.
 
 import { AssetError, parseAsset } from './asset.js';
 import { cameraFromJson, cameraToJson } from './camera.js';
@@ -72,6 +74,8 @@ class Viewer {
     const radius = 0.5 * Math.hypot(...asset.box[1].map((v, i) => v - asset.box[0][i]));
     const distance = radius / Math.sin(Math.atan((0.5 * Math.min(width, height)) / fx));
     this.controls = new CameraControls(canvas, asset.box, distance, () => this.invalidate());
+    // the slider spans the longest loop; the clock itself runs on (each object wraps on its own)
+    this.period = Math.max(0, ...asset.dynamic.map((o) => 1 / o.loopHz));
     this.time = 0; // seconds on the dynamic objects' clock
     this.playing = false;
     this.dirty = true;
@@ -131,16 +135,26 @@ class Viewer {
     $('hud-samples').textContent = this.samples === undefined ? '-' : this.samples.toFixed(1);
   }
 
-  // Dynamic objects (issue 8) will be drawn at this time; static assets have none, so the slider
-  // and play button stay disabled until the asset holds some.
+  // Show the dynamic objects at second t of playback (the renderer merges them for that time; the
+  // next frame, or renderCamera, draws it). Without dynamic objects there is nothing to move.
   setTime(t) {
+    if (!this.asset.dynamic.length) return;
     this.time = t;
-    $('time').value = t;
+    const states = this.renderer.setTime(t);
+    $('time').value = t % this.period;
+    $('hud-time').textContent = `${t.toFixed(2)} s (${states.map((s) => `${Math.round(s.u * 100)}%`).join(', ')} of the clip)`;
+    this.invalidate();
+  }
+
+  togglePlay() {
+    this.playing = !this.playing;
+    $('play').textContent = this.playing ? 'Pause' : 'Play';
   }
 
   async enterVR() {
     this.vr = new VRSession(this.gl, this.renderer, this.asset.box, fixedScale,
-                            (s) => this.hud(s.frameMs, s.scale, s.march, s.frame % 90 === 0));
+                            (s) => this.hud(s.frameMs, s.scale, s.march, s.frame % 90 === 0),
+                            (dt) => { if (this.playing) this.setTime(this.time + dt); });
     $('enter-vr').textContent = 'Exit VR';
     await this.vr.start();
     this.vr = null;
@@ -150,7 +164,9 @@ class Viewer {
 
   // Render a nerfstudio-style camera (what `vitrina render --camera` takes) at its own size, full
   // resolution, and read it back: {rgba (base64, top row first), width, height, samplesPerRay, camera}.
+  // options: the player's RenderConfig (skip, earlyStop, lod, stepRatio), and time (seconds: setTime first).
   renderCamera(json, options = {}) {
+    if (options.time !== undefined) this.setTime(options.time);
     const cam = cameraFromJson(json);
     const march = this.renderer.marchView(cam, cam.width, cam.height, 1, options);
     return shotToJson({ ...this.renderer.readMarch(march), camera: cameraToJson(cam, cam.width, cam.height, march) });
@@ -189,13 +205,23 @@ async function start() {
   const renderer = new Renderer(gl, asset, shader);
   const viewer = new Viewer(gl, asset, renderer);
   $('hud-levels').textContent = `${asset.levels.length} (${renderer.stats.bricks} bricks, ${(renderer.stats.textureBytes / 2 ** 20).toFixed(0)} MiB)`;
-  $('hud-skipped').textContent = asset.skipped.length ? `not drawn yet: ${asset.skipped.join(', ')}` : '';
+  $('hud-skipped').textContent = asset.skipped.length ? `not drawn: ${asset.skipped.join(', ')}` : '';
   $('mode').addEventListener('change', (e) => viewer.controls.setMode(e.target.value));
-  $('time').addEventListener('input', (e) => viewer.setTime(Number(e.target.value)));
-  $('play').addEventListener('click', () => {
-    viewer.playing = !viewer.playing;
-    $('play').textContent = viewer.playing ? 'Pause' : 'Play';
-  });
+  if (asset.dynamic.length) {
+    const slider = $('time');
+    slider.max = viewer.period;
+    slider.step = viewer.period / 500;
+    $('hud-dynamic').textContent = asset.dynamic.map((o) =>
+      `${o.name} (${o.deformation.keyframes} keyframes, loops every ${(1 / o.loopHz).toFixed(2)} s)`).join(', ');
+    $('hud-time-row').hidden = false;
+    for (const el of [slider, $('play')]) {
+      el.disabled = false;
+      el.title = el === slider ? `playback time, 0 to ${viewer.period.toFixed(2)} s` : 'play / pause the dynamic objects';
+    }
+    slider.addEventListener('input', (e) => viewer.setTime(Number(e.target.value)));
+    $('play').addEventListener('click', () => viewer.togglePlay());
+    viewer.setTime(0);
+  }
   const vrButton = $('enter-vr');
   if (await vrSupported()) {
     vrButton.disabled = false;

@@ -6,56 +6,56 @@
 //   corners that exist); LOD by distance with linear blending in bands; empty-space skipping over
 //   skip cells and macro cells that snaps back onto the n grid (so it changes no pixel);
 //   front-to-back compositing that stops at transmittance < uEarlyStop.
+//
+// Dynamic objects (docs/asset-format.md, "Dynamic objects"), as vitrina/player/dynamic.py draws them:
+// for the time shown, the player resamples each object into the static levels — at every static
+// voxel centre inside the object's region it reads the canonical levels at o + Δ(o, t) (o: the centre
+// in object space) and joins that with the static voxel as one medium — and then marches the merged
+// levels like static ones. This file does the same on the GPU, so the values and the sampling points
+// are the player's (static voxel centres, then the march's trilinear reads of the merged voxels):
+//   PASS_RESAMPLE: one fragment per voxel of the static bricks that a region reaches (the "dynamic
+//     slots", listed at load): the merged voxel at the current time, as float bits;
+//   PASS_ALLOCATE: one fragment per slot: whether the brick holds any dynamic density. Where the
+//     static level has no brick the player adds one only then, and its voxels without density are
+//     stored zeros (black, density 0) that count in the colour weights like any stored voxel;
+//   neither: the march, reading merged voxels in slot bricks and static ones elsewhere.
+// The renderer compiles this file once per pass, with "#define PASS_..." after the first line, and
+// runs the two passes whenever the time changes (Renderer.setTime), not per frame.
 precision highp float;
 precision highp int;
 precision highp usampler3D;
 precision highp isampler3D;
+precision highp usampler2D;
+precision highp isampler2D;
 
-const int MAX_LEVELS = 8;
+const int MAX_LEVELS = 8;  // static levels
+const int MAX_SLOTS = 16;  // level slots: the static levels, then the canonical levels of the dynamic objects
+const int MAX_DYNAMIC = 4;  // dynamic objects
 const int MACRO = 4;  // skip cells per macro cell and axis (the player's MACRO)
+const int ROW = 2048;  // texels per row of the 2D tables (slots, merged voxels, allocation): index i at (i % ROW, i / ROW)
 
-// Brick pool of every level, concatenated: one texel per voxel, (packed RGB, density code). Brick b
+// Brick pool of every level slot, concatenated: one texel per voxel, (packed RGB, density code). Brick b
 // sits at atlas brick (b % A.x, (b / A.x) % A.y, b / (A.x * A.y)), voxels x, y, z along texture x, y, z.
 uniform usampler3D uPool;
 uniform ivec2 uAtlas;  // A: bricks per atlas row (x) and per atlas slice (y)
-uniform int uBrickShift;  // log2 of the brick size B (one B for all levels)
-// Per-level grids stacked along texture z: indirection (global brick id or -1), skip cells, macro cells.
+uniform int uBrickShift;  // log2 of the brick size B (one B for all levels and objects)
+// Per-slot indirection grids stacked along texture z: (global brick id or -1, dynamic slot or -1).
 uniform isampler3D uIndirection;
-uniform usampler3D uSkip;
-uniform usampler3D uMacro;
 
-uniform vec3 uOrigin[MAX_LEVELS];  // world position of voxel (0, 0, 0)'s corner
-uniform float uVoxel[MAX_LEVELS];  // voxel size, scene units
-uniform ivec3 uBricks[MAX_LEVELS];
-uniform int uIndZ[MAX_LEVELS];  // z offset of the level in uIndirection
-uniform int uCell[MAX_LEVELS];  // voxels per skip cell
-uniform ivec3 uSkipDims[MAX_LEVELS];
-uniform int uSkipZ[MAX_LEVELS];
-uniform ivec3 uMacroDims[MAX_LEVELS];
-uniform int uMacroZ[MAX_LEVELS];
-uniform ivec3 uRgbBits[MAX_LEVELS];
-uniform vec3 uRgbMin[MAX_LEVELS];
-uniform vec3 uRgbMax[MAX_LEVELS];
-// density of each uint8 code per level (eq. 16's gamma curve, decoded at load exactly as the player
+uniform vec3 uOrigin[MAX_SLOTS];  // world (canonical levels: object) position of voxel (0, 0, 0)'s corner
+uniform float uVoxel[MAX_SLOTS];  // voxel size, scene (object) units
+uniform ivec3 uBricks[MAX_SLOTS];
+uniform int uIndZ[MAX_SLOTS];  // z offset of the slot in uIndirection
+uniform ivec3 uRgbBits[MAX_SLOTS];
+uniform vec3 uRgbMin[MAX_SLOTS];
+uniform vec3 uRgbMax[MAX_SLOTS];
+// density of each uint8 code per slot (eq. 16's gamma curve, decoded at load exactly as the player
 // decodes it: one fetch instead of a pow per corner, the largest cost of a sample in SwiftShader)
-uniform highp sampler2D uDensity;  // R32F, 256 x levels
-uniform int uBands;  // levels - 1 when LOD is on, else 0
-uniform vec2 uBand[MAX_LEVELS - 1];  // (start, end), distance from the eye
-
-uniform vec3 uBoxMin;
-uniform vec3 uBoxMax;
-uniform vec3 uBackground;
-uniform float uStep;  // level-0 step, scene units
-uniform float uEarlyStop;
-uniform bool uSkipEmpty;
-uniform int uMaxIterations;  // a bound on the loop, from the box diagonal (a valid file never reaches it)
-
-uniform mat4 uCameraToWorld;  // OpenGL camera-to-world (x right, y up, looking down -z)
-uniform vec4 uIntrinsics;  // fx, fy, cx, cy in pixels of the render target, origin top-left
-uniform vec4 uViewport;  // x, y, width, height of the render target, pixels
-
-layout(location = 0) out vec4 outColor;
-layout(location = 1) out uint outSamples;
+uniform highp sampler2D uDensity;  // R32F, 256 x slots
+// the merged voxels of the dynamic slots (float bits of density, r, g, b), B^3 per slot, x-major
+uniform usampler2D uDynamicPool;
+uniform int uSlotCount;
+uniform usampler2D uAllocated;  // per dynamic slot: 1 where the brick holds dynamic density (PASS_ALLOCATE)
 
 struct Reading {
   float sigma;
@@ -74,9 +74,9 @@ float decodeDensity(uint q, int k) {
   return texelFetch(uDensity, ivec2(q, k), 0).r;
 }
 
-// global brick id of level k's brick at brick coordinate b (b inside the level)
-int brickAt(int k, ivec3 b) {
-  return texelFetch(uIndirection, ivec3(b.x, b.y, b.z + uIndZ[k]), 0).r;
+// (global brick id, dynamic slot) of slot k's brick at brick coordinate b (b inside the level)
+ivec2 brickAt(int k, ivec3 b) {
+  return texelFetch(uIndirection, ivec3(b.x, b.y, b.z + uIndZ[k]), 0).rg;
 }
 
 uvec2 voxelAt(int brick, ivec3 local) {
@@ -84,11 +84,19 @@ uvec2 voxelAt(int brick, ivec3 local) {
   return texelFetch(uPool, (atlas << uBrickShift) + local, 0).rg;
 }
 
-// Trilinear (density, colour) of level k at world point p: voxels floor(g) and floor(g) + 1 per axis,
-// g = (p - origin) / voxel - 1/2. Missing voxels read density 0 and drop out of the colour weights.
+ivec2 tableAt(int i) {
+  return ivec2(i % ROW, i / ROW);
+}
+
+#if !defined(PASS_ALLOCATE)  // (that pass reads uDynamicPool only: it draws into uAllocated)
+// Trilinear (density, colour) of slot k at point p (world, or object space for a canonical level):
+// voxels floor(g) and floor(g) + 1 per axis, g = (p - origin) / voxel - 1/2. Missing voxels read
+// density 0 and drop out of the colour weights. In the march a brick some dynamic region reaches
+// reads its merged voxels; PASS_RESAMPLE reads stored voxels only (it writes the merged ones: a
+// texture may not be read where it is drawn into, so that branch is compiled out there).
 // (No all-corners-in-one-brick shortcut as in the player: in SwiftShader's SIMD lanes a branch taken
 // by some fragments of a quad costs both paths, and measured twice as slow.)
-Reading sampleLevel(int k, vec3 p) {
+Reading sampleSlot(int k, vec3 p) {
   vec3 g = (p - uOrigin[k]) / uVoxel[k] - 0.5;
   ivec3 i0 = ivec3(floor(g));
   vec3 f = g - vec3(i0);
@@ -100,18 +108,66 @@ Reading sampleLevel(int k, vec3 p) {
     ivec3 o = ivec3(c >> 2, (c >> 1) & 1, c & 1);
     ivec3 i = i0 + o;
     if (any(lessThan(i, ivec3(0))) || any(greaterThanEqual(i, size))) continue;
-    int brick = brickAt(k, i >> uBrickShift);
-    if (brick < 0) continue;
+    ivec2 brick = brickAt(k, i >> uBrickShift);
+    ivec3 local = i & mask;
+    float s;
+    vec3 colour;
+#if !defined(PASS_RESAMPLE)
+    if (brick.y >= 0) {
+      // a brick a dynamic region reaches: the merged voxel of this time; without a static brick it
+      // exists only if the player would have added one (PASS_ALLOCATE's verdict)
+      if (brick.x < 0 && texelFetch(uAllocated, tableAt(brick.y), 0).r == 0u) continue;
+      int index = (brick.y << (3 * uBrickShift)) + (((local.x << uBrickShift) + local.y) << uBrickShift) + local.z;
+      uvec4 v = texelFetch(uDynamicPool, tableAt(index), 0);
+      s = uintBitsToFloat(v.x);
+      colour = uintBitsToFloat(v.yzw);
+    } else
+#endif
+    {
+      if (brick.x < 0) continue;
+      uvec2 v = voxelAt(brick.x, local);
+      s = decodeDensity(v.g, k);
+      colour = decodeRgb(v.r, k);
+    }
     vec3 wv = mix(1.0 - f, f, vec3(o));
     float w = wv.x * wv.y * wv.z;
-    uvec2 v = voxelAt(brick, i & mask);
-    sigma += w * decodeDensity(v.g, k);
-    rgb += w * decodeRgb(v.r, k);
+    sigma += w * s;
+    rgb += w * colour;
     wsum += w;
   }
   if (wsum <= 1e-12) return Reading(0.0, vec3(0.0), false);
   return Reading(sigma, rgb / wsum, true);
 }
+#endif
+
+#if !defined(PASS_RESAMPLE) && !defined(PASS_ALLOCATE)
+// ---- the march ------------------------------------------------------------------------------------
+
+// Per static level skip cells and macro cells, stacked along texture z.
+uniform usampler3D uSkip;
+uniform usampler3D uMacro;
+uniform int uCell[MAX_LEVELS];  // voxels per skip cell
+uniform ivec3 uSkipDims[MAX_LEVELS];
+uniform int uSkipZ[MAX_LEVELS];
+uniform ivec3 uMacroDims[MAX_LEVELS];
+uniform int uMacroZ[MAX_LEVELS];
+uniform int uBands;  // levels - 1 when LOD is on, else 0
+uniform vec2 uBand[MAX_LEVELS - 1];  // (start, end), distance from the eye
+
+uniform vec3 uBoxMin;
+uniform vec3 uBoxMax;
+uniform vec3 uBackground;
+uniform float uStep;  // level-0 step, scene units
+uniform float uEarlyStop;
+uniform bool uSkipEmpty;
+uniform int uMaxIterations;  // a bound on the loop, from the box diagonal (a valid file never reaches it)
+
+uniform mat4 uCameraToWorld;  // OpenGL camera-to-world (x right, y up, looking down -z)
+uniform vec4 uIntrinsics;  // fx, fy, cx, cy in pixels of the render target, origin top-left
+uniform vec4 uViewport;  // x, y, width, height of the render target, pixels
+
+layout(location = 0) out vec4 outColor;
+layout(location = 1) out uint outSamples;
 
 // (level k, weight of level k) at distance t: inside band k the sample blends k (weight w) with k + 1
 int levelAt(float t, out float w) {
@@ -208,9 +264,9 @@ void main() {
       occupiedUntil = exitT;
     }
     ++samples;
-    Reading r = sampleLevel(k, p);
+    Reading r = sampleSlot(k, p);
     if (w < 1.0) {  // inside a band: blend with the next coarser level (eq. 10)
-      Reading r2 = sampleLevel(k + 1, p);
+      Reading r2 = sampleSlot(k + 1, p);
       r.sigma = w * r.sigma + (1.0 - w) * r2.sigma;
       if (r.valid && r2.valid) r.rgb = mix(r2.rgb, r.rgb, w);
       else if (r2.valid) r.rgb = r2.rgb;
@@ -226,3 +282,126 @@ void main() {
   outColor = vec4(acc + trans * uBackground, 1.0);
   outSamples = samples;
 }
+#endif
+
+#if defined(PASS_RESAMPLE)
+// ---- resampling the dynamic objects into the static bricks (vitrina/player/dynamic.py, merge_dynamic) ----
+
+uniform highp isampler2D uSlots;  // per dynamic slot: (brick x, y, z, static level)
+uniform ivec3 uDims[MAX_LEVELS];  // voxels per axis of each static level (the player merges none beyond them)
+uniform int uDynamicCount;
+uniform mat4 uWorldToObject[MAX_DYNAMIC];  // inverse of the object's transform
+uniform float uScale[MAX_DYNAMIC];  // the transform's scale: density per object unit / scale = per world unit
+uniform vec3 uRegionMin[MAX_DYNAMIC];
+uniform vec3 uRegionSize[MAX_DYNAMIC];  // region_box max - min
+uniform ivec3 uRegionDims[MAX_DYNAMIC];
+uniform int uRegionZ[MAX_DYNAMIC];
+uniform usampler3D uRegion;  // every object's region cells, stacked: cell (x, y, z) at texel (z, y, x + uRegionZ)
+uniform vec3 uDeformMin[MAX_DYNAMIC];  // the displacement grids' box, object units
+uniform vec3 uDeformSize[MAX_DYNAMIC];
+uniform ivec3 uDeformDims[MAX_DYNAMIC];  // D: vertices per axis
+uniform vec3 uDispMin[MAX_DYNAMIC];
+uniform vec3 uDispSpan[MAX_DYNAMIC];  // displacement_max - displacement_min
+// every object's keyframes, stacked: vertex (x, y, z) of keyframe k at texel (z, y, x + k * DX + the
+// object's offset) — the file's uint8[K][DX][DY][DZ][3] uploaded as it is
+uniform usampler3D uDisplacement;
+uniform ivec2 uKeyZ[MAX_DYNAMIC];  // texel z of vertex x = 0 of the two keyframes around the clip time
+uniform float uKeyW[MAX_DYNAMIC];  // the second one's weight
+uniform vec3 uGain[MAX_DYNAMIC];  // colour multiplier at the clip time (1 without gains)
+uniform int uCanonical[MAX_DYNAMIC];  // slot of the object's canonical level 0
+uniform int uCanonicalLevels[MAX_DYNAMIC];
+
+layout(location = 0) out uvec4 outVoxel;
+
+// the player's in_region: o inside region_box (half-open) and in a cell marked 1
+bool inRegion(int j, vec3 o) {
+  vec3 r = (o - uRegionMin[j]) / uRegionSize[j];
+  if (any(lessThan(r, vec3(0.0))) || any(greaterThanEqual(r, vec3(1.0)))) return false;
+  ivec3 cell = clamp(ivec3(r * vec3(uRegionDims[j])), ivec3(0), uRegionDims[j] - 1);
+  return texelFetch(uRegion, ivec3(cell.z, cell.y, cell.x + uRegionZ[j]), 0).r != 0u;
+}
+
+// the player's displacement_at: Δ (object units) at o, trilinear over the vertices of the two keyframes
+// (clamped to the grid's box), then linear in time
+vec3 displacementAt(int j, vec3 o) {
+  ivec3 dims = uDeformDims[j];
+  vec3 g = clamp((o - uDeformMin[j]) / uDeformSize[j], 0.0, 1.0) * vec3(dims - 1);
+  ivec3 base = min(ivec3(floor(g)), dims - 2);
+  vec3 f = g - vec3(base);
+  vec3 q0 = vec3(0.0), q1 = vec3(0.0);
+  for (int c = 0; c < 8; ++c) {
+    ivec3 o3 = ivec3(c >> 2, (c >> 1) & 1, c & 1);
+    vec3 wv = mix(1.0 - f, f, vec3(o3));
+    float w = wv.x * wv.y * wv.z;
+    ivec3 v = base + o3;
+    q0 += w * vec3(texelFetch(uDisplacement, ivec3(v.z, v.y, v.x + uKeyZ[j].x), 0).rgb);
+    q1 += w * vec3(texelFetch(uDisplacement, ivec3(v.z, v.y, v.x + uKeyZ[j].y), 0).rgb);
+  }
+  // each vertex decodes as min + q / 255 * span; the weights sum to 1, so decoding the sum is the same
+  vec3 d0 = uDispMin[j] + q0 / 255.0 * uDispSpan[j], d1 = uDispMin[j] + q1 / 255.0 * uDispSpan[j];
+  return (1.0 - uKeyW[j]) * d0 + uKeyW[j] * d1;
+}
+
+void main() {
+  int index = int(gl_FragCoord.y) * ROW + int(gl_FragCoord.x);
+  int slot = index >> (3 * uBrickShift);
+  if (slot >= uSlotCount) {
+    outVoxel = uvec4(0u);
+    return;
+  }
+  int mask = (1 << uBrickShift) - 1;
+  int v = index & ((1 << (3 * uBrickShift)) - 1);
+  ivec3 local = ivec3(v >> (2 * uBrickShift), (v >> uBrickShift) & mask, v & mask);  // x-major, as bricks
+  ivec4 entry = texelFetch(uSlots, tableAt(slot), 0);
+  int k = entry.w;
+  ivec3 i = (entry.xyz << uBrickShift) + local;
+  // the static voxel (zeros where the level has no brick: the player's added brick)
+  float sigma = 0.0;
+  vec3 rgb = vec3(0.0);
+  int brick = brickAt(k, entry.xyz).x;
+  if (brick >= 0) {
+    uvec2 q = voxelAt(brick, local);
+    sigma = decodeDensity(q.g, k);
+    rgb = decodeRgb(q.r, k);
+  }
+  if (all(lessThan(i, uDims[k]))) {
+    vec3 centre = uOrigin[k] + (vec3(i) + 0.5) * uVoxel[k];
+    // one object after the other, as the player merges them (the result is their sum either way)
+    for (int j = 0; j < MAX_DYNAMIC; ++j) {
+      if (j >= uDynamicCount) break;
+      vec3 o = (uWorldToObject[j] * vec4(centre, 1.0)).xyz;
+      if (!inRegion(j, o)) continue;
+      // static level k reads the object's canonical level min(k, count - 1)
+      Reading d = sampleSlot(uCanonical[j] + min(k, uCanonicalLevels[j] - 1), o + displacementAt(j, o));
+      float sigmaD = d.sigma / uScale[j];  // per world unit
+      vec3 rgbD = d.rgb * uGain[j];
+      // one medium: densities add, colours weighted by density (the static colour where both are 0)
+      float total = sigma + sigmaD;
+      if (total > 0.0) rgb = (sigma * rgb + sigmaD * rgbD) / total;
+      sigma = total;
+    }
+  }
+  outVoxel = uvec4(floatBitsToUint(sigma), floatBitsToUint(rgb));
+}
+#endif
+
+#if defined(PASS_ALLOCATE)
+// ---- which slot bricks hold dynamic density (the player adds a brick to an empty one only then) ----
+
+layout(location = 0) out uint outAllocated;
+
+void main() {
+  int slot = int(gl_FragCoord.y) * ROW + int(gl_FragCoord.x);
+  uint hit = 0u;
+  if (slot < uSlotCount) {
+    int n = 1 << (3 * uBrickShift);
+    for (int v = 0; v < n; ++v) {
+      if (uintBitsToFloat(texelFetch(uDynamicPool, tableAt((slot << (3 * uBrickShift)) + v), 0).x) > 0.0) {
+        hit = 1u;
+        break;
+      }
+    }
+  }
+  outAllocated = hit;
+}
+#endif

@@ -2,10 +2,21 @@
 // shader as the player decodes them), the skip hierarchy derived at load as the player derives it
 // (vitrina/player/scene.py: skip_cell, skip_grid, macro_grid), and one march pass per view into an
 // offscreen target at the resolution scale, then an upscale into the view's viewport.
+//
+// Dynamic objects (vitrina/player/dynamic.py): at load, the static bricks whose voxel centres some
+// object's region reaches become "dynamic slots" (listed, float64, with the player's region test), and
+// the skip grids count those voxels as occupied (whatever the time, so skipping stays exact); the
+// canonical levels join the brick pool. setTime(seconds) maps the time to each object's keyframes and
+// gain as the player does and runs the shader's two passes (march.frag.glsl: PASS_RESAMPLE,
+// PASS_ALLOCATE) that merge the objects into the slot bricks; every march after that draws that time.
 
-import { MAX_LEVELS } from './asset.js';
+import { MAX_DYNAMIC, MAX_LEVELS, MAX_SLOTS } from './asset.js';
 
 const MACRO = 4; // skip cells per macro cell and axis, as the player's MACRO
+const ROW = 2048; // texels per row of the 2D tables (the shader's ROW)
+// texture unit of every sampler, the same in each of the shader's passes
+const UNITS = { uPool: 0, uIndirection: 1, uSkip: 2, uMacro: 3, uDensity: 4, uDynamicPool: 5, uAllocated: 6,
+                uSlots: 7, uDisplacement: 8, uRegion: 9 };
 
 const FULLSCREEN_VS = `#version 300 es
 void main() {  // one triangle covering the viewport
@@ -22,6 +33,12 @@ out vec4 outColor;
 void main() {
   outColor = texture(uImage, (gl_FragCoord.xy - uViewport.xy) / uViewport.zw * uExtent);
 }`;
+
+// the shader source with `#define pass` after its #version line (null: the march)
+function withPass(source, pass) {
+  const eol = source.indexOf('\n') + 1;
+  return pass ? `${source.slice(0, eol)}#define ${pass}\n${source.slice(eol)}` : source;
+}
 
 function compile(gl, vs, fs) {
   const program = gl.createProgram();
@@ -42,7 +59,8 @@ function compile(gl, vs, fs) {
   return { program, uniforms };
 }
 
-// a texture read with texelFetch only; size [w, h] (2D) or [w, h, d] (3D), x fastest in data
+// a texture read with texelFetch only; size [w, h] (2D) or [w, h, d] (3D), x fastest in data;
+// data null: storage only (a render target, or filled by parts)
 function texture(gl, internal, format, type, size, data) {
   const target = size.length === 3 ? gl.TEXTURE_3D : gl.TEXTURE_2D;
   const tex = gl.createTexture();
@@ -52,12 +70,22 @@ function texture(gl, internal, format, type, size, data) {
   gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
   if (size.length === 3) {
     gl.texStorage3D(target, 1, internal, ...size);
-    gl.texSubImage3D(target, 0, 0, 0, 0, ...size, format, type, data);
+    if (data) gl.texSubImage3D(target, 0, 0, 0, 0, ...size, format, type, data);
   } else {
     gl.texStorage2D(target, 1, internal, ...size);
-    gl.texSubImage2D(target, 0, 0, 0, ...size, format, type, data);
+    if (data) gl.texSubImage2D(target, 0, 0, 0, ...size, format, type, data);
   }
   return { target, tex };
+}
+
+// a 2D render target texture and its framebuffer
+function renderTarget(gl, internal, size) {
+  const t = texture(gl, internal, null, null, size, null);
+  const framebuffer = gl.createFramebuffer();
+  gl.bindFramebuffer(gl.FRAMEBUFFER, framebuffer);
+  gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, t.tex, 0);
+  gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+  return { ...t, framebuffer, size };
 }
 
 // Density a code decodes to (eq. 16), as vitrina.quantize.dequantize_density (float64, then float32)
@@ -66,13 +94,21 @@ function densityOf(level, q) {
   return Math.max(lo + (q / 255) * (hi - lo), 0) ** (1 / level.gamma);
 }
 
+// Mark the skip cells a sample in which can read voxel (X, Y, Z): trilinear reads reach one voxel
+// beyond the cell, so voxel X marks every cell c with c * cell - 1 <= X <= (c + 1) * cell (per axis).
+function markVoxel({ dims, grid }, cell, X, Y, Z) {
+  for (let cx = Math.max(Math.floor((X - 1) / cell), 0); cx <= Math.min(Math.floor((X + 1) / cell), dims[0] - 1); cx++)
+    for (let cy = Math.max(Math.floor((Y - 1) / cell), 0); cy <= Math.min(Math.floor((Y + 1) / cell), dims[1] - 1); cy++)
+      for (let cz = Math.max(Math.floor((Z - 1) / cell), 0); cz <= Math.min(Math.floor((Z + 1) / cell), dims[2] - 1); cz++)
+        grid[(cx * dims[1] + cy) * dims[2] + cz] = 1;
+}
+
 // uint8 skip grid (bricks * B / cell per axis, x-major): 1 where a sample inside the cell can read a
-// non-zero density; trilinear reads reach one voxel beyond the cell, so voxel X marks every cell c
-// with c * cell - 1 <= X <= (c + 1) * cell (per axis).
+// non-zero density
 function skipGrid(level, cell) {
   const B = level.brickSize, [BX, BY, BZ] = level.bricks;
   const dims = level.bricks.map((b) => (b * B) / cell);
-  const grid = new Uint8Array(dims[0] * dims[1] * dims[2]);
+  const skip = { dims, grid: new Uint8Array(dims[0] * dims[1] * dims[2]) };
   const nonzero = Array.from({ length: 256 }, (_, q) => densityOf(level, q) > 0);
   const B3 = B * B * B;
   for (let bx = 0; bx < BX; bx++) for (let by = 0; by < BY; by++) for (let bz = 0; bz < BZ; bz++) {
@@ -80,15 +116,75 @@ function skipGrid(level, cell) {
     if (brick < 0) continue;
     const voxels = level.density.subarray(brick * B3, (brick + 1) * B3);
     for (let v = 0; v < B3; v++) {
-      if (!nonzero[voxels[v]]) continue;
-      const X = bx * B + Math.floor(v / (B * B)), Y = by * B + (Math.floor(v / B) % B), Z = bz * B + (v % B);
-      for (let cx = Math.max(Math.floor((X - 1) / cell), 0); cx <= Math.min(Math.floor((X + 1) / cell), dims[0] - 1); cx++)
-        for (let cy = Math.max(Math.floor((Y - 1) / cell), 0); cy <= Math.min(Math.floor((Y + 1) / cell), dims[1] - 1); cy++)
-          for (let cz = Math.max(Math.floor((Z - 1) / cell), 0); cz <= Math.min(Math.floor((Z + 1) / cell), dims[2] - 1); cz++)
-            grid[(cx * dims[1] + cy) * dims[2] + cz] = 1;
+      if (nonzero[voxels[v]]) markVoxel(skip, cell, bx * B + Math.floor(v / (B * B)), by * B + (Math.floor(v / B) % B), bz * B + (v % B));
     }
   }
-  return { dims, grid };
+  return skip;
+}
+
+// Row-major 4x4 inverse of an affine row-major 4x4 (last row 0 0 0 1), float64.
+function invertAffine(m) {
+  const [a, b, c, d, e, f, g, h, i] = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+  const det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g);
+  const r = [(e * i - f * h) / det, (c * h - b * i) / det, (b * f - c * e) / det,
+             (f * g - d * i) / det, (a * i - c * g) / det, (c * d - a * f) / det,
+             (d * h - e * g) / det, (b * g - a * h) / det, (a * e - b * d) / det];
+  const t = [m[3], m[7], m[11]];
+  const out = new Float64Array(16);
+  for (let row = 0; row < 3; row++) {
+    for (let col = 0; col < 3; col++) out[row * 4 + col] = r[row * 3 + col];
+    out[row * 4 + 3] = -(r[row * 3] * t[0] + r[row * 3 + 1] * t[1] + r[row * 3 + 2] * t[2]);
+  }
+  out[15] = 1;
+  return out;
+}
+
+// Call visit(X, Y, Z) for every voxel of static `level` whose centre lies in `obj`'s region: the
+// voxels vitrina/player/dynamic.py's merge_dynamic joins the object into (the voxel range of the
+// region box's world bounds, then its in_region test at the centres in object space; float64 as there).
+function regionVoxels(level, obj, visit) {
+  const m = obj.transform, inv = invertAffine(m);
+  const { regionBox: [rmin, rmax], regionDims: G, region } = obj.deformation;
+  const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+  for (let c = 0; c < 8; c++) {
+    const p = [c & 4 ? rmax[0] : rmin[0], c & 2 ? rmax[1] : rmin[1], c & 1 ? rmax[2] : rmin[2]];
+    for (let a = 0; a < 3; a++) {
+      const w = m[a * 4] * p[0] + m[a * 4 + 1] * p[1] + m[a * 4 + 2] * p[2] + m[a * 4 + 3];
+      lo[a] = Math.min(lo[a], w);
+      hi[a] = Math.max(hi[a], w);
+    }
+  }
+  const clip = (v, a) => Math.min(Math.max(v, 0), level.dims[a]);
+  const i0 = lo.map((v, a) => clip(Math.floor((v - level.origin[a]) / level.voxelSize), a));
+  const i1 = hi.map((v, a) => clip(Math.ceil((v - level.origin[a]) / level.voxelSize), a));
+  const centre = (i, a) => level.origin[a] + (i + 0.5) * level.voxelSize;
+  for (let X = i0[0]; X < i1[0]; X++) for (let Y = i0[1]; Y < i1[1]; Y++) for (let Z = i0[2]; Z < i1[2]; Z++) {
+    const p = [centre(X, 0), centre(Y, 1), centre(Z, 2)];
+    const cell = [0, 0, 0];
+    let inside = true;
+    for (let a = 0; a < 3 && inside; a++) {
+      const o = inv[a * 4] * p[0] + inv[a * 4 + 1] * p[1] + inv[a * 4 + 2] * p[2] + inv[a * 4 + 3];
+      const r = (o - rmin[a]) / (rmax[a] - rmin[a]);
+      inside = r >= 0 && r < 1;
+      cell[a] = Math.min(Math.max(Math.trunc(r * G[a]), 0), G[a] - 1);
+    }
+    if (inside && region[(cell[0] * G[1] + cell[1]) * G[2] + cell[2]]) visit(X, Y, Z);
+  }
+}
+
+// Normalised clip time of an object at playback second s (vitrina/player/dynamic.py's clip_time:
+// the clip loops loop_hz times a second), its two keyframes and the second one's weight, its gain.
+function clipState(obj, seconds) {
+  const x = seconds * obj.loopHz;
+  const u = x - Math.floor(x); // Python's x % 1.0 (never negative)
+  const K = obj.deformation.keyframes;
+  const pos = u * (K - 1);
+  const k0 = Math.min(Math.floor(pos), Math.max(K - 2, 0));
+  const w = K > 1 ? pos - k0 : 0;
+  const k1 = Math.min(k0 + 1, K - 1);
+  const gains = obj.deformation.gain;
+  const gain = gains ? gains[k0].map((g, c) => (1 - w) * g + w * gains[k1][c]) : [1, 1, 1];
+  return { u, k0, k1, w, gain };
 }
 
 // max of a skip grid over blocks of MACRO^3 cells
@@ -123,17 +219,27 @@ export class Renderer {
     this.gl = gl;
     this.asset = asset;
     this.march = compile(gl, FULLSCREEN_VS, marchSource);
+    this.resample = compile(gl, FULLSCREEN_VS, withPass(marchSource, 'PASS_RESAMPLE'));
+    this.allocate = compile(gl, FULLSCREEN_VS, withPass(marchSource, 'PASS_ALLOCATE'));
     this.present = compile(gl, FULLSCREEN_VS, PRESENT_FS);
     this.vao = gl.createVertexArray();
     this.target = null;
     this.uploadLevels();
+    this.setTime(0);
   }
 
   uploadLevels() {
     const { gl, asset } = this;
-    const levels = asset.levels;
+    const levels = asset.levels, dynamic = asset.dynamic;
+    // level slots: the static levels, then each dynamic object's canonical levels
+    const canonicalFirst = [];
+    const slots = levels.slice();
+    for (const obj of dynamic) {
+      canonicalFirst.push(slots.length);
+      slots.push(...obj.levels);
+    }
     const B = levels[0].brickSize, B3 = B * B * B;
-    const total = levels.reduce((s, lv) => s + lv.brickCount, 0);
+    const total = slots.reduce((s, lv) => s + lv.brickCount, 0);
     // atlas of bricks, about cubic, within the 3D texture limit
     const side = Math.max(1, Math.ceil(Math.cbrt(total)));
     const atlas = [side, side, Math.max(1, Math.ceil(total / (side * side)))];
@@ -142,8 +248,8 @@ export class Renderer {
     const size = atlas.map((a) => a * B);
     const pool = new Uint16Array(size[0] * size[1] * size[2] * 2);
     let first = 0;
-    const firsts = levels.map((lv) => { const f = first; first += lv.brickCount; return f; });
-    levels.forEach((lv, k) => {
+    const firsts = slots.map((lv) => { const f = first; first += lv.brickCount; return f; });
+    slots.forEach((lv, k) => {
       for (let b = 0; b < lv.brickCount; b++) {
         const id = firsts[k] + b;
         const ax = (id % atlas[0]) * B, ay = (Math.floor(id / atlas[0]) % atlas[1]) * B, az = Math.floor(id / (atlas[0] * atlas[1])) * B;
@@ -155,47 +261,186 @@ export class Renderer {
         }
       }
     });
-    const indirection = stack(levels.map((lv, k) => ({
-      dims: lv.bricks, grid: lv.indirection.map((b) => (b < 0 ? -1 : b + firsts[k])),
-    })), Int32Array);
     const cells = levels.map((lv, k) => Math.max(B >> k, 1));
     const skips = levels.map((lv, k) => skipGrid(lv, cells[k]));
+    // dynamic slots: static bricks holding a voxel centre in some region, (bx, by, bz, level) each;
+    // those voxels count as occupied for skipping at every time (a superset of where the player's
+    // merged levels have density at any one time, so skipping still changes no pixel)
+    const slotOf = levels.map((lv) => new Int32Array(lv.indirection.length).fill(-1));
+    const slotTable = [];
+    levels.forEach((lv, k) => {
+      const [, BY, BZ] = lv.bricks;
+      for (const obj of dynamic) {
+        regionVoxels(lv, obj, (X, Y, Z) => {
+          markVoxel(skips[k], cells[k], X, Y, Z);
+          const bx = Math.floor(X / B), by = Math.floor(Y / B), bz = Math.floor(Z / B);
+          const b = (bx * BY + by) * BZ + bz;
+          if (slotOf[k][b] < 0) {
+            slotOf[k][b] = slotTable.length / 4;
+            slotTable.push(bx, by, bz, k);
+          }
+        });
+      }
+    });
+    const slotCount = slotTable.length / 4;
+    const indirection = stack(slots.map((lv, k) => ({
+      dims: lv.bricks, grid: lv.indirection.map((b) => (b < 0 ? -1 : b + firsts[k])),
+    })), Int32Array);
+    // second channel: the dynamic slot of each static brick, or -1
+    const rg = new Int32Array(indirection.data.length * 2).fill(-1);
+    indirection.data.forEach((v, i) => { rg[2 * i] = v; });
+    levels.forEach((lv, k) => {
+      const [BX, BY, BZ] = lv.bricks, z0 = indirection.offsets[k], [W, H] = indirection.size;
+      for (let x = 0; x < BX; x++) for (let y = 0; y < BY; y++) for (let z = 0; z < BZ; z++)
+        rg[(((z0 + z) * H + y) * W + x) * 2 + 1] = slotOf[k][(x * BY + y) * BZ + z];
+    });
     const skip = stack(skips, Uint8Array), macro = stack(skips.map(macroGrid), Uint8Array);
 
-    const densities = new Float32Array(256 * levels.length);
-    levels.forEach((lv, k) => { for (let q = 0; q < 256; q++) densities[k * 256 + q] = densityOf(lv, q); });
+    const densities = new Float32Array(256 * slots.length);
+    slots.forEach((lv, k) => { for (let q = 0; q < 256; q++) densities[k * 256 + q] = densityOf(lv, q); });
+    const maxSize = gl.getParameter(gl.MAX_TEXTURE_SIZE);
+    const rows = (n) => Math.max(1, Math.ceil(n / ROW));
+    if (rows(slotCount * B3) > maxSize) throw new Error(`the dynamic objects reach ${slotCount} bricks: too many for this GPU's textures`);
+    const slotData = new Int32Array(ROW * rows(slotCount) * 4);
+    slotData.set(slotTable);
     this.textures = {
       uPool: texture(gl, gl.RG16UI, gl.RG_INTEGER, gl.UNSIGNED_SHORT, size, pool),
-      uIndirection: texture(gl, gl.R32I, gl.RED_INTEGER, gl.INT, indirection.size, indirection.data),
+      uIndirection: texture(gl, gl.RG32I, gl.RG_INTEGER, gl.INT, indirection.size, rg),
       uSkip: texture(gl, gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, skip.size, skip.data),
       uMacro: texture(gl, gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, macro.size, macro.data),
-      uDensity: texture(gl, gl.R32F, gl.RED, gl.FLOAT, [256, levels.length], densities),
+      uDensity: texture(gl, gl.R32F, gl.RED, gl.FLOAT, [256, slots.length], densities),
+      uSlots: texture(gl, gl.RGBA32I, gl.RGBA_INTEGER, gl.INT, [ROW, rows(slotCount)], slotData),
+      uDynamicPool: renderTarget(gl, gl.RGBA32UI, [ROW, rows(slotCount * B3)]),
+      uAllocated: renderTarget(gl, gl.R8UI, [ROW, rows(slotCount)]),
+      ...this.uploadDeformations(),
     };
-    const u = this.march.uniforms;
-    gl.useProgram(this.march.program);
-    Object.keys(this.textures).forEach((name, unit) => gl.uniform1i(u[name], unit));
-    gl.uniform2i(u.uAtlas, atlas[0], atlas[1]);
-    gl.uniform1i(u.uBrickShift, Math.log2(B));
-    const pad = (rows, n) => rows.concat(Array(MAX_LEVELS - rows.length).fill(Array(n).fill(0))).flat();
-    gl.uniform3fv(u.uOrigin, pad(levels.map((lv) => lv.origin), 3));
-    gl.uniform1fv(u.uVoxel, pad(levels.map((lv) => [lv.voxelSize]), 1));
-    gl.uniform3iv(u.uBricks, pad(levels.map((lv) => lv.bricks), 3));
-    gl.uniform1iv(u.uIndZ, pad(indirection.offsets.map((z) => [z]), 1));
-    gl.uniform1iv(u.uCell, pad(cells.map((c) => [c]), 1));
-    gl.uniform3iv(u.uSkipDims, pad(skips.map((s) => s.dims), 3));
-    gl.uniform1iv(u.uSkipZ, pad(skip.offsets.map((z) => [z]), 1));
-    gl.uniform3iv(u.uMacroDims, pad(skips.map((s) => s.dims.map((n) => Math.ceil(n / MACRO))), 3));
-    gl.uniform1iv(u.uMacroZ, pad(macro.offsets.map((z) => [z]), 1));
-    gl.uniform3iv(u.uRgbBits, pad(levels.map((lv) => lv.rgbBits), 3));
-    gl.uniform3fv(u.uRgbMin, pad(levels.map((lv) => lv.rgbMin), 3));
-    gl.uniform3fv(u.uRgbMax, pad(levels.map((lv) => lv.rgbMax), 3));
+    const pad = (rows_, n, max = MAX_SLOTS) => rows_.concat(Array(max - rows_.length).fill(Array(n).fill(0))).flat();
+    const common = (program) => {
+      const u = program.uniforms;
+      gl.useProgram(program.program);
+      for (const [name, unit] of Object.entries(UNITS)) if (u[name]) gl.uniform1i(u[name], unit);
+      gl.uniform2i(u.uAtlas, atlas[0], atlas[1]);
+      gl.uniform1i(u.uBrickShift, Math.log2(B));
+      gl.uniform3fv(u.uOrigin, pad(slots.map((lv) => lv.origin), 3));
+      gl.uniform1fv(u.uVoxel, pad(slots.map((lv) => [lv.voxelSize]), 1));
+      gl.uniform3iv(u.uBricks, pad(slots.map((lv) => lv.bricks), 3));
+      gl.uniform1iv(u.uIndZ, pad(indirection.offsets.map((z) => [z]), 1));
+      gl.uniform3iv(u.uRgbBits, pad(slots.map((lv) => lv.rgbBits), 3));
+      gl.uniform3fv(u.uRgbMin, pad(slots.map((lv) => lv.rgbMin), 3));
+      gl.uniform3fv(u.uRgbMax, pad(slots.map((lv) => lv.rgbMax), 3));
+      gl.uniform1i(u.uSlotCount, slotCount);
+      return u;
+    };
+    let u = common(this.march);
+    gl.uniform1iv(u.uCell, pad(cells.map((c) => [c]), 1, MAX_LEVELS));
+    gl.uniform3iv(u.uSkipDims, pad(skips.map((s) => s.dims), 3, MAX_LEVELS));
+    gl.uniform1iv(u.uSkipZ, pad(skip.offsets.map((z) => [z]), 1, MAX_LEVELS));
+    gl.uniform3iv(u.uMacroDims, pad(skips.map((s) => s.dims.map((n) => Math.ceil(n / MACRO))), 3, MAX_LEVELS));
+    gl.uniform1iv(u.uMacroZ, pad(macro.offsets.map((z) => [z]), 1, MAX_LEVELS));
     if (asset.bands.length) gl.uniform2fv(u.uBand, asset.bands.flat());
     gl.uniform3fv(u.uBoxMin, asset.box[0]);
     gl.uniform3fv(u.uBoxMax, asset.box[1]);
     gl.uniform3fv(u.uBackground, asset.background);
+    common(this.allocate);
+    u = common(this.resample);
+    gl.uniform3iv(u.uDims, pad(levels.map((lv) => lv.dims), 3, MAX_LEVELS));
+    const obj = (f, n) => pad(dynamic.map(f), n, MAX_DYNAMIC);
+    gl.uniform1i(u.uDynamicCount, dynamic.length);
+    const inverse = new Float32Array(16 * MAX_DYNAMIC);
+    dynamic.forEach((o, j) => {  // row major (the file's) -> column major (GLSL's)
+      const inv = invertAffine(o.transform);
+      for (let r = 0; r < 4; r++) for (let c = 0; c < 4; c++) inverse[j * 16 + c * 4 + r] = inv[r * 4 + c];
+    });
+    gl.uniformMatrix4fv(u.uWorldToObject, false, inverse);
+    gl.uniform1fv(u.uScale, obj((o) => [o.scale], 1));
+    gl.uniform3fv(u.uRegionMin, obj((o) => o.deformation.regionBox[0], 3));
+    gl.uniform3fv(u.uRegionSize, obj((o) => o.deformation.regionBox[1].map((v, a) => v - o.deformation.regionBox[0][a]), 3));
+    gl.uniform3iv(u.uRegionDims, obj((o) => o.deformation.regionDims, 3));
+    gl.uniform1iv(u.uRegionZ, obj((o, j) => [this.deformations[j].regionZ], 1));
+    gl.uniform3fv(u.uDeformMin, obj((o) => o.deformation.box[0], 3));
+    gl.uniform3fv(u.uDeformSize, obj((o) => o.deformation.box[1].map((v, a) => v - o.deformation.box[0][a]), 3));
+    gl.uniform3iv(u.uDeformDims, obj((o) => o.deformation.dims, 3));
+    gl.uniform3fv(u.uDispMin, obj((o) => o.deformation.displacementMin, 3));
+    gl.uniform3fv(u.uDispSpan, obj((o) => o.deformation.displacementMax.map((v, a) => v - o.deformation.displacementMin[a]), 3));
+    gl.uniform1iv(u.uCanonical, obj((o, j) => [canonicalFirst[j]], 1));
+    gl.uniform1iv(u.uCanonicalLevels, obj((o) => [o.levels.length], 1));
+    this.slotCount = slotCount;
     const diagonal = Math.hypot(...asset.box[1].map((v, i) => v - asset.box[0][i]));
     this.maxIterations = Math.ceil(diagonal / levels[0].voxelSize) * 2 + 16;
-    this.stats = { bricks: total, textureBytes: pool.byteLength + indirection.data.byteLength + skip.data.byteLength + macro.data.byteLength };
+    this.stats = { bricks: total, dynamicBricks: slotCount,
+                   textureBytes: pool.byteLength + rg.byteLength + skip.data.byteLength + macro.data.byteLength + slotCount * B3 * 16 };
+  }
+
+  // Every dynamic object's displacement grids and region cells, each stacked along z of one 3D
+  // texture as the file stores them (x slowest: texel (z, y, x + offset)); this.deformations gets
+  // each object's offsets. Without dynamic objects, 1-texel stand-ins.
+  uploadDeformations() {
+    const { gl } = this;
+    const dynamic = this.asset.dynamic.map((o) => o.deformation);
+    const limit = gl.getParameter(gl.MAX_3D_TEXTURE_SIZE);
+    let dispZ = 0, regionZ = 0;
+    this.deformations = dynamic.map((d) => {
+      const at = { dispZ, regionZ };
+      dispZ += d.keyframes * d.dims[0];
+      regionZ += d.regionDims[0];
+      return at;
+    });
+    const dispSize = [Math.max(1, ...dynamic.map((d) => d.dims[2])), Math.max(1, ...dynamic.map((d) => d.dims[1])), Math.max(1, dispZ)];
+    const regionSize = [Math.max(1, ...dynamic.map((d) => d.regionDims[2])), Math.max(1, ...dynamic.map((d) => d.regionDims[1])), Math.max(1, regionZ)];
+    if ([...dispSize, ...regionSize].some((n) => n > limit)) {
+      throw new Error(`the dynamic objects' displacement grids (${dispZ} keyframe slices) do not fit this GPU's 3D textures (${limit})`);
+    }
+    const displacement = texture(gl, gl.RGB8UI, gl.RGB_INTEGER, gl.UNSIGNED_BYTE, dispSize, null);
+    const region = texture(gl, gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, regionSize, null);
+    dynamic.forEach((d, j) => {
+      gl.bindTexture(gl.TEXTURE_3D, displacement.tex);
+      gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, this.deformations[j].dispZ, d.dims[2], d.dims[1], d.keyframes * d.dims[0],
+                       gl.RGB_INTEGER, gl.UNSIGNED_BYTE, d.displacement);
+      gl.bindTexture(gl.TEXTURE_3D, region.tex);
+      gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, this.deformations[j].regionZ, d.regionDims[2], d.regionDims[1], d.regionDims[0],
+                       gl.RED_INTEGER, gl.UNSIGNED_BYTE, d.region);
+    });
+    return { uDisplacement: displacement, uRegion: region };
+  }
+
+  // bind the textures `program` samples (and only those: one may be the current render target)
+  bindTextures(program) {
+    const { gl } = this;
+    for (const [name, unit] of Object.entries(UNITS)) {
+      if (!program.uniforms[name]) continue;
+      gl.activeTexture(gl.TEXTURE0 + unit);
+      gl.bindTexture(this.textures[name].target, this.textures[name].tex);
+    }
+  }
+
+  // Show the dynamic objects at playback second `seconds` (each loops at its loop_hz): their
+  // keyframes and gains for that time, then the resample and allocate passes. Returns each object's
+  // state ({u, k0, k1, w, gain}, see clipState).
+  setTime(seconds) {
+    const { gl } = this;
+    this.seconds = seconds;
+    const states = this.asset.dynamic.map((o) => clipState(o, seconds));
+    if (!this.slotCount) return states;
+    const u = this.resample.uniforms;
+    gl.useProgram(this.resample.program);
+    const pad = (rows_, n) => rows_.concat(Array(MAX_DYNAMIC - rows_.length).fill(Array(n).fill(0))).flat();
+    gl.uniform2iv(u.uKeyZ, pad(this.asset.dynamic.map((o, j) => [0, 1].map((e) =>
+      this.deformations[j].dispZ + (e ? states[j].k1 : states[j].k0) * o.deformation.dims[0])), 2));
+    gl.uniform1fv(u.uKeyW, pad(states.map((s) => [s.w]), 1));
+    gl.uniform3fv(u.uGain, pad(states.map((s) => s.gain), 3));
+    gl.disable(gl.DEPTH_TEST);
+    gl.disable(gl.BLEND);
+    gl.bindVertexArray(this.vao);
+    for (const [program, name] of [[this.resample, 'uDynamicPool'], [this.allocate, 'uAllocated']]) {
+      const target = this.textures[name];
+      gl.useProgram(program.program);
+      this.bindTextures(program);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, target.framebuffer);
+      gl.viewport(0, 0, ...target.size);
+      gl.drawArrays(gl.TRIANGLES, 0, 3);
+    }
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    return states;
   }
 
   // the offscreen march target: colour (RGBA8) and samples per ray (R32UI), at least width x height
@@ -241,10 +486,7 @@ export class Renderer {
     gl.disable(gl.DEPTH_TEST);
     gl.disable(gl.BLEND);
     gl.useProgram(this.march.program);
-    Object.values(this.textures).forEach(({ target, tex }, unit) => {
-      gl.activeTexture(gl.TEXTURE0 + unit);
-      gl.bindTexture(target, tex);
-    });
+    this.bindTextures(this.march);
     gl.uniformMatrix4fv(u.uCameraToWorld, false, camera.c2w);
     gl.uniform4f(u.uIntrinsics, camera.fx * sx, camera.fy * sy, camera.cx * sx, camera.cy * sy);
     gl.uniform4f(u.uViewport, 0, 0, w, h);

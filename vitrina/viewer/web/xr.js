@@ -43,9 +43,10 @@ function viewToScene(sceneFromXr, viewMatrix, box) {
 
 export class VRSession {
   // renderer: the Renderer; box: scene box; fixedScale: a resolution scale, or null for dynamic;
-  // onFrame(stats): called each frame with {frameMs, scale, march (the last eye's size), frame (count)}
-  constructor(gl, renderer, box, fixedScale, onFrame) {
-    Object.assign(this, { gl, renderer, box, onFrame });
+  // onFrame(stats): called each frame with {frameMs, scale, march (the last eye's size), frame (count)};
+  // beforeFrame(seconds): called before each frame is drawn with the time since the last (playback)
+  constructor(gl, renderer, box, fixedScale, onFrame, beforeFrame = () => {}) {
+    Object.assign(this, { gl, renderer, box, onFrame, beforeFrame });
     this.resolution = new DynamicResolution(HEADSET_FRAME_MS, { fixed: fixedScale });
     this.captures = [];
   }
@@ -74,6 +75,7 @@ export class VRSession {
     if (!this.sceneFromXr) this.sceneFromXr = placement(pose.transform.matrix, this.box);
     const frameMs = this.lastTime === undefined ? HEADSET_FRAME_MS : time - this.lastTime;
     this.lastTime = time;
+    this.beforeFrame(Math.min(Math.max(frameMs, 0), 100) / 1000);
     const scale = this.resolution.scale;
     const layer = session.renderState.baseLayer;
     const waiting = this.captures.splice(0);
