@@ -71,7 +71,25 @@ def score(trainer, scene, frames, in_mask: bool) -> tuple[float, float]:
     return float(np.mean(ps)), float(np.mean(ss))
 
 
-def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = True) -> dict:
+DATASET_DIRS = {"lego": "blender_lego_400", "dtu": "dtu_scan65_800", "fern": "llff_fern"}
+
+
+def save_run(trainer, name: str, train, out: Path) -> None:
+    """The trained field as a run folder (what `vitrina bake` and bench/bake.py read)."""
+    from dataclasses import asdict
+
+    from vitrina.train.run import _write_json, save_checkpoint
+
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    _write_json(out / "config.json", {"data": str((DATA / DATASET_DIRS[name]).resolve()), "format": name,
+                                      "train_views_spec": None, "holdout_views_spec": None,
+                                      "train_frames": [int(i) for i in train], "holdout_frames": [],
+                                      "train": asdict(trainer.config)})
+    save_checkpoint(out, trainer)
+
+
+def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = True,
+        save_dir: Path | None = None) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
@@ -91,6 +109,8 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
             probes.append((record["time"], score(trainer, scene, probe_frames, in_mask)[0]))
 
     fit = trainer.fit(on_log=probe)
+    if save_dir is not None and name in DATASET_DIRS:
+        save_run(trainer, name, train, save_dir / f"{name}-priors-{'on' if priors else 'off'}{'' if semantic else '-uniform'}")
     final_psnr, final_ssim = score(trainer, scene, test, in_mask)
     probes.append((round(fit["seconds"], 1), score(trainer, scene, probe_frames, in_mask)[0]))
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
@@ -115,13 +135,16 @@ def main() -> None:
     parser.add_argument("--probe-seconds", type=float, default=30.0)
     parser.add_argument("--semantic-ablation", action="store_true",
                         help="with priors on, also train with uniform L_app weights (issue 5's comparison)")
+    parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
+                        help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            new = [run(name, priors, args.budget_minutes, args.probe_seconds)]
+            new = [run(name, priors, args.budget_minutes, args.probe_seconds, save_dir=args.save_runs)]
             if priors and args.semantic_ablation:
-                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=False))
+                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=False,
+                                save_dir=args.save_runs))
             rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
             for r in new:

@@ -93,3 +93,16 @@ def test_convergence_stops_training_after_a_tail(small_scene):
     fit = trainer.fit()
     assert fit["converged_at"] == 40 and fit["steps"] == 47
     assert trainer.learning_rate(0.0) == pytest.approx(0.01)  # the tail runs at a tenth of the rate
+
+
+def test_growth_carries_the_optimiser_moments(small_scene):
+    """A stage change keeps Adam's state (resampled like the grid), not a fresh optimiser."""
+    trainer = _trainer(small_scene, occupancy_warmup=10 ** 6)
+    for _ in range(5):
+        trainer._train_step(0.05)
+    old = trainer.optimizer.state[trainer.field.density]["exp_avg_sq"].clone()
+    trainer.grow(48 * 2 - 1)  # same box, every old vertex is a new one: the moments survive exactly
+    new = trainer.optimizer.state[trainer.field.density]["exp_avg_sq"]
+    assert new.shape == (95 ** 3, 1) and float(new.min()) >= 0.0
+    assert np.allclose(new.view(95, 95, 95)[::2, ::2, ::2].reshape(-1, 1).numpy(), old.numpy(), atol=1e-7)
+    assert int(trainer.optimizer.state[trainer.field.density]["step"]) == 5

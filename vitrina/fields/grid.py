@@ -123,17 +123,24 @@ class GridField(torch.nn.Module):
         self.resolution = resolution
 
     @torch.no_grad()
-    def resample(self, box, resolution: int) -> None:
+    def resample(self, box, resolution: int):
         """Move the grid to ``box: (2, 3)`` (inside the current one) at ``resolution`` voxels per axis:
-        the same function, sampled where the scene actually is."""
+        the same function, sampled where the scene actually is. Returns the map from per-vertex tensors of the old layout ``(R^3, C)`` to the new one
+        (e.g. for an optimiser's moments)."""
         box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
         ticks = torch.linspace(0, 1, resolution)
         unit = torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3)
         points01 = self.normalize(box[0] + unit * (box[1] - box[0]))
-        self.density = torch.nn.Parameter(trilinear(self.density, self.resolution, points01).contiguous())
-        self.colour = torch.nn.Parameter(trilinear(self.colour, self.resolution, points01).contiguous())
+        old = self.resolution
+
+        def carry(values: torch.Tensor) -> torch.Tensor:
+            return trilinear(values, old, points01).contiguous()
+
+        self.density = torch.nn.Parameter(carry(self.density))
+        self.colour = torch.nn.Parameter(carry(self.colour))
         self.box.copy_(box)
         self.resolution = resolution
+        return carry
 
     def dense_density(self) -> torch.Tensor:
         """Density at every grid vertex, ``(R, R, R)``."""

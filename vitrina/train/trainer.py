@@ -259,7 +259,9 @@ class Trainer:
             hi = (cells.max(0).values + 1 + m).clamp(max=g).float() / g
             size = self.occupancy.box[1] - self.occupancy.box[0]
             box = torch.stack([self.occupancy.box[0] + lo * size, self.occupancy.box[0] + hi * size])
-        self.field.resample(box, resolution)
+        moments = {name: self.optimizer.state.get(getattr(self.field, name), {}) for name in ("density", "colour")}
+        envmap_state = {p: self.optimizer.state[p] for p in self.envmap.parameters()} if self.envmap else {}
+        carry = self.field.resample(box, resolution)
         self.box = self.field.box.clone()
         if self.rays.depth is not None:
             self._drop_unreachable_depth()
@@ -268,6 +270,14 @@ class Trainer:
         centres = self.occupancy.cell_centers()
         self.occupancy.occupied = old.lookup(centres).view(self.occupancy.occupied.shape)
         self.optimizer = self._make_optimizer()
+        # Adam's moments move with the grid: a fresh optimiser's first steps are ~lr on every touched
+        # voxel whatever its gradient, which undid each stage's start (lego-20: train PSNR 22.6 -> 12.3)
+        for name, state in moments.items():
+            if state:
+                self.optimizer.state[getattr(self.field, name)] = {
+                    "step": state["step"].clone(), "exp_avg": carry(state["exp_avg"]),
+                    "exp_avg_sq": carry(state["exp_avg_sq"]).clamp_(min=0.0)}
+        self.optimizer.state.update(envmap_state)
 
     def _make_optimizer(self):
         params = list(self.field.parameters()) + (list(self.envmap.parameters()) if self.envmap else [])
@@ -398,7 +408,7 @@ class Trainer:
             geometry = geo.item()
         if self.step == 0:
             self.initial_loss = mse  # the ablation's "loss at step 0" (photometric MSE), with or without init
-        self.optimizer.zero_grad(set_to_none=False)
+        self.optimizer.zero_grad(set_to_none=True)  # the kernel's gradient becomes .grad, no copy
         loss.backward()
         r = self.field.resolution
         tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, gamma * cfg.tv_density, self.generator)
