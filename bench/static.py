@@ -7,11 +7,11 @@ Protocols (shared/data/README.md):
 - dtu: DTU scan65 at 400x300, 20 views spread over the 49, evaluated on the other 29 inside the mask;
 - fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test);
 - synth: the built-in watch scene, 20 views at 400x300, 6 held-out views, scored inside the product
-  and stand masks (``--semantic-ablation`` adds a run with uniform L_app weights).
+  and stand masks (``--semantic-ablation`` adds a run with the paper's semantic L_app weights).
 Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
-poses fixed, outlier filter + Poisson surface -> dense initialisation, and semantic weights where
-the data has masks (DTU); the depth prior L_geo is off by default (see README). "off" = an empty,
-fully occupied start, uniform L_app. Every ~``--probe-seconds`` of training, two held-out views are scored (not counted as
+poses fixed, outlier filter + Poisson surface -> dense initialisation, uniform L_app (the semantic
+weights lost on DTU, issue 5); the depth prior L_geo is off by default (see README). "off" = an empty,
+fully occupied start. Every ~``--probe-seconds`` of training, two held-out views are scored (not counted as
 training time), which gives the "time to reach the priors-off final PSNR" of the ablation.
 Prints a table and writes bench/results/static.json.
 """
@@ -29,7 +29,7 @@ import numpy as np
 
 from vitrina import datasets
 from vitrina.evaluate import psnr, ssim
-from vitrina.train import TrainConfig, Trainer
+from vitrina.train import SEMANTIC_WEIGHTS, TrainConfig, Trainer
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -88,16 +88,15 @@ def save_run(trainer, name: str, train, out: Path) -> None:
     save_checkpoint(out, trainer)
 
 
-def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = True,
+def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,
         save_dir: Path | None = None) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
         scene.points = None  # LLFF ships points of all 20 images: "off" must not use them
     config = TrainConfig(budget_minutes=budget, points="triangulate" if name != "synth" else "auto") if priors \
-        else TrainConfig(budget_minutes=budget, init_from_points=False, depth_prior=False, semantic_weights=None)
-    if not semantic:
-        config.semantic_weights = None
+        else TrainConfig(budget_minutes=budget, init_from_points=False, depth_prior=False)
+    config.semantic_weights = SEMANTIC_WEIGHTS if semantic else None
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
     probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
@@ -110,7 +109,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
 
     fit = trainer.fit(on_log=probe)
     if save_dir is not None and name in DATASET_DIRS:
-        save_run(trainer, name, train, save_dir / f"{name}-priors-{'on' if priors else 'off'}{'' if semantic else '-uniform'}")
+        save_run(trainer, name, train, save_dir / f"{name}-priors-{'on' if priors else 'off'}{'-semantic' if semantic else ''}")
     final_psnr, final_ssim = score(trainer, scene, test, in_mask)
     probes.append((round(fit["seconds"], 1), score(trainer, scene, probe_frames, in_mask)[0]))
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
@@ -134,7 +133,7 @@ def main() -> None:
     parser.add_argument("--priors", choices=["on", "off", "both"], default="both")
     parser.add_argument("--probe-seconds", type=float, default=30.0)
     parser.add_argument("--semantic-ablation", action="store_true",
-                        help="with priors on, also train with uniform L_app weights (issue 5's comparison)")
+                        help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (issue 5's comparison)")
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
                         help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
@@ -143,7 +142,7 @@ def main() -> None:
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
             new = [run(name, priors, args.budget_minutes, args.probe_seconds, save_dir=args.save_runs)]
             if priors and args.semantic_ablation:
-                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=False,
+                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True,
                                 save_dir=args.save_runs))
             rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)

@@ -61,8 +61,11 @@ def test_info_table_and_bad_path(data_dir, tmp_path):
 def test_prior_switches_map_to_the_training_config():
     from vitrina.cli import _prior_switches
 
-    assert _prior_switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True}
+    from vitrina.train import SEMANTIC_WEIGHTS
+
+    assert _prior_switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True,
+                                      "semantic_weights": SEMANTIC_WEIGHTS}
     assert _prior_switches("none") == {"init_from_points": False, "geometry_prior": False, "depth_prior": False,
                                        "semantic_weights": None}
     assert _prior_switches("init, semantic") == {"init_from_points": True, "geometry_prior": False,
-                                                 "depth_prior": False}
+                                                 "depth_prior": False, "semantic_weights": (0.1, 0.2, 0.7)}

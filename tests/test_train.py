@@ -4,7 +4,7 @@ import pytest
 
 from vitrina.evaluate import psnr
 from vitrina.synth import SynthConfig, render_static
-from vitrina.train import TrainConfig, Trainer
+from vitrina.train import SEMANTIC_WEIGHTS, TrainConfig, Trainer
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_initialisation_from_dense_points_lowers_the_first_loss(data_dir):
 
 
 def test_semantic_weights_and_depth_prior_reach_the_rays(small_scene):
-    trainer = _trainer(small_scene, depth_prior=True)
+    trainer = _trainer(small_scene, depth_prior=True, semantic_weights=SEMANTIC_WEIGHTS)
     masks = np.concatenate([small_scene.load_mask(i).reshape(-1) for i in trainer.train_frames])
     expected = np.array([0.1, 0.2, 0.7], np.float32)[masks]
     assert np.array_equal(trainer.rays.weight.numpy(), expected)
@@ -75,7 +75,7 @@ def test_semantic_weights_and_depth_prior_reach_the_rays(small_scene):
     depth = np.concatenate([small_scene.load_depth(i).reshape(-1) for i in trainer.train_frames])
     truth = depth / trainer.rays.z_scale.numpy()
     assert np.median(np.abs(trainer.rays.depth.numpy()[confident] - truth[confident])) < 0.01
-    assert _trainer(small_scene, semantic_weights=None).rays.weight is None
+    assert _trainer(small_scene).rays.weight is None  # uniform by default (issue 5's measurement)
 
 
 def test_loss_phases_and_learning_rate_schedule(small_scene):

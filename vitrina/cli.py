@@ -78,10 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--train-views", help="frames of the train split to use: a slice a:b:c or a list 0,5,10")
     train.add_argument("--holdout-views", help="frames of the train split to hold out and render at the end")
     train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0, help="1: view-dependent colour")
-    train.add_argument("--priors", default="init,poisson,semantic", metavar="LIST",
+    train.add_argument("--priors", default="init,poisson", metavar="LIST",
                        help="priors to use: a comma list of init (start from the points), poisson (densify them), "
                             "depth (L_geo; needs poisson; off by default, see README), semantic (class weights "
-                            "in L_app); or all, or none (default: init,poisson,semantic)")
+                            "in L_app); or all, or none (default: init,poisson)")
     train.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     train.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
@@ -147,7 +147,9 @@ def _prior_switches(spec: str) -> dict:
         raise VitrinaError(f"--priors {spec}: unknown {', '.join(sorted(unknown))}; use all, none or {','.join(PRIORS)}")
     switches = {"init_from_points": "init" in chosen, "geometry_prior": "poisson" in chosen,
                 "depth_prior": "depth" in chosen}
-    return switches | ({} if "semantic" in chosen else {"semantic_weights": None})
+    from vitrina.train import SEMANTIC_WEIGHTS
+
+    return switches | {"semantic_weights": SEMANTIC_WEIGHTS if "semantic" in chosen else None}
 
 
 def _parse_box(text: str, flag: str) -> tuple:

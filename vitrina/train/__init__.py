@@ -1,4 +1,4 @@
 """Optimise a radiance field on a scene: losses, schedule, checkpoints, metrics."""
-from vitrina.train.trainer import TrainConfig, Trainer, train
+from vitrina.train.trainer import SEMANTIC_WEIGHTS, TrainConfig, Trainer, train
 
-__all__ = ["TrainConfig", "Trainer", "train"]
+__all__ = ["SEMANTIC_WEIGHTS", "TrainConfig", "Trainer", "train"]

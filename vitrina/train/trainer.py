@@ -38,6 +38,9 @@ from vitrina.render.views import render_image
 from vitrina.train.rays import build_ray_bank
 
 
+SEMANTIC_WEIGHTS = (0.1, 0.2, 0.7)  # the paper's L_app weights: background, stand, product
+
+
 @dataclass
 class TrainConfig:
     budget_minutes: float = 10.0  # wall-clock training time (data loading, logging and checkpoints not included)
@@ -54,8 +57,12 @@ class TrainConfig:
     # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
     phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
     appearance_loss: str = "mse"  # "mse" or "l1"
-    # semantic weights of L_app per class (background, stand, product); None: uniform
-    semantic_weights: tuple | None = (0.1, 0.2, 0.7)
+    # weights of L_app per class (background, stand, product), e.g. SEMANTIC_WEIGHTS; None: uniform.
+    # Uniform by measurement (issue 5): DTU-20, product-region PSNR after 3000 steps 18.67 uniform vs
+    # 15.35 with the paper's 0.1 / 0.2 / 0.7 (2-minute budget: 18.92 vs 17.48); synth +0.6 to +1.0 dB
+    # for the weights. A background weighted 0.1 is fitted loosely, and what explains it badly floats in
+    # front of the product in new views.
+    semantic_weights: tuple | None = None
     # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step
     tv_density: float = 6e-4
     tv_colour: float = 6e-3
