@@ -82,9 +82,10 @@ def test_loss_phases_and_learning_rate_schedule(small_scene):
     trainer = _trainer(small_scene, init_from_points=False, depth_prior=False)
     assert trainer.loss_weights(0.0) == trainer.loss_weights(0.39) == (0.5, 0.4, 0.1)
     assert trainer.loss_weights(0.41) == trainer.loss_weights(1.0) == (0.3, 0.6, 0.1)
-    assert trainer.learning_rate(0.0) == pytest.approx(0.1)
-    assert trainer.learning_rate(0.5) == pytest.approx(0.1 * 0.9 ** 11)  # 22 decays over the budget
-    assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 21)
+    assert trainer.learning_rate(0.0) == pytest.approx(0.3)
+    assert trainer.learning_rate(0.34) == pytest.approx(0.3 * 0.9)  # 3 decays over the budget
+    assert trainer.learning_rate(0.5) == pytest.approx(0.3 * 0.9)
+    assert trainer.learning_rate(0.999) == pytest.approx(0.3 * 0.9 ** 2)
 
 
 def test_convergence_stops_training_after_a_tail(small_scene):
@@ -92,7 +93,7 @@ def test_convergence_stops_training_after_a_tail(small_scene):
                        converge_window=20, converge_tol=10.0, converge_tail=7)  # any change counts as converged
     fit = trainer.fit()
     assert fit["converged_at"] == 40 and fit["steps"] == 47
-    assert trainer.learning_rate(0.0) == pytest.approx(0.01)  # the tail runs at a tenth of the rate
+    assert trainer.learning_rate(0.0) == pytest.approx(0.03)  # the tail runs at a tenth of the rate
 
 
 def test_growth_carries_the_optimiser_moments(small_scene):

@@ -49,11 +49,14 @@ class TrainConfig:
     # (fraction of the budget, grid resolution): coarse-to-fine growth
     resolution_schedule: tuple = ((0.0, 64), (0.15, 96), (0.35, 128), (0.55, 160))
     field: GridFieldConfig = field(default_factory=GridFieldConfig)
-    lr: float = 0.1
+    # Adam on raw density / colour logits. lr 0.3 and 3 decays by measurement: lego-20, 1500 steps,
+    # held-out PSNR 21.16 at lr 0.1 with 22 decays (ending at 0.1 x lr), 22.41 with 3, 23.16 at lr 0.2
+    # and 3 decays, 23.38 at lr 0.3 and 3 (train views 22.7 -> 25.4: the grid was under-fitted)
+    lr: float = 0.3
     # the paper's "x0.9 every 1000 steps", scaled to the budget: lr drops x lr_decay at lr_decays
-    # evenly spaced points of it (22 decays end at ~0.1 x lr)
+    # evenly spaced points of it (3: a 10-minute budget runs ~3000-4000 steps here)
     lr_decay: float = 0.9
-    lr_decays: int = 22
+    lr_decays: int = 3
     # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
     phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
     appearance_loss: str = "mse"  # "mse" or "l1"
