@@ -1,6 +1,7 @@
 """Static sparse-input reconstruction benchmark (issue 4): PSNR / SSIM within a wall-clock budget.
 
     .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego,dtu,fern] [--priors both]
+    .venv/bin/python bench/static.py --datasets dtu --priors on --semantic-ablation --max-steps 3000 --budget-minutes 600
 
 Protocols (shared/data/README.md):
 - lego: Blender lego, train frames 0:100:5 (20 views), every 8th test frame, whole image;
@@ -89,13 +90,13 @@ def save_run(trainer, name: str, train, out: Path) -> None:
 
 
 def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,
-        save_dir: Path | None = None) -> dict:
+        save_dir: Path | None = None, max_steps: int = 100_000) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
         scene.points = None  # LLFF ships points of all 20 images: "off" must not use them
-    config = TrainConfig(budget_minutes=budget, points="triangulate" if name != "synth" else "auto") if priors \
-        else TrainConfig(budget_minutes=budget, init_from_points=False, depth_prior=False)
+    config = TrainConfig(budget_minutes=budget, max_steps=max_steps, points="triangulate" if name != "synth" else "auto") \
+        if priors else TrainConfig(budget_minutes=budget, max_steps=max_steps, init_from_points=False, depth_prior=False)
     config.semantic_weights = SEMANTIC_WEIGHTS if semantic else None
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
@@ -131,6 +132,8 @@ def main() -> None:
     parser.add_argument("--budget-minutes", type=float, default=10.0)
     parser.add_argument("--datasets", default="lego,dtu,fern", help="comma list of: " + ", ".join(PROTOCOLS))
     parser.add_argument("--priors", choices=["on", "off", "both"], default="both")
+    parser.add_argument("--max-steps", type=int, default=100_000,
+                        help="a step budget too (with a large --budget-minutes: comparisons that a loaded machine cannot skew)")
     parser.add_argument("--probe-seconds", type=float, default=30.0)
     parser.add_argument("--semantic-ablation", action="store_true",
                         help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (issue 5's comparison)")
@@ -140,10 +143,11 @@ def main() -> None:
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            new = [run(name, priors, args.budget_minutes, args.probe_seconds, save_dir=args.save_runs)]
+            new = [run(name, priors, args.budget_minutes, args.probe_seconds, save_dir=args.save_runs,
+                       max_steps=args.max_steps)]
             if priors and args.semantic_ablation:
                 new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True,
-                                save_dir=args.save_runs))
+                                save_dir=args.save_runs, max_steps=args.max_steps))
             rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
             for r in new:
@@ -155,7 +159,7 @@ def main() -> None:
                       f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
     RESULTS.mkdir(exist_ok=True)
     out = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "load_avg": os.getloadavg(),
-           "budget_minutes": args.budget_minutes, "rows": rows}
+           "budget_minutes": args.budget_minutes, "max_steps": args.max_steps, "rows": rows}
     (RESULTS / "static.json").write_text(json.dumps(out, indent=1))
     print(f"wrote {RESULTS / 'static.json'}")
 
