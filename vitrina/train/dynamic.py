@@ -36,6 +36,10 @@ from vitrina.train.trainer import TrainConfig, Trainer
 @dataclass
 class DynamicTrainConfig(TrainConfig):
     rays_per_step: int = 2048  # the PyTorch renderer with Δ costs ~3x the fused kernel per ray
+    # the static trainer's lr 0.3 / 3 decays were measured on static scenes only; the dynamic loop keeps the
+    # schedule it was tuned with
+    lr: float = 0.1
+    lr_decays: int = 22
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
     # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M
     resolution_schedule: tuple = ((0.0, 48), (0.2, 72), (0.45, 104))
