@@ -44,12 +44,11 @@ def machine() -> dict:
 def dynamic_ssim(trainer: DynamicTrainer, camera: int, frames: int) -> float:
     """Mean SSIM between consecutive renders of one (half-size) camera over consecutive frame times."""
     cams = trainer.scene.cameras[[camera]].scaled(0.5)
-    from vitrina.render.joint import PlacedField, render_image_joint
+    from vitrina.render.deformed import render_image_deformed
 
-    placed = [PlacedField(trainer.dynamic_field, trainer.occupancy)]
     bg = trainer.envmap if trainer.envmap is not None else trainer.background
-    renders = [render_image_joint(placed, cams, 0, 0.4 + k * trainer.frame_dt, trainer.sample_step, bg,
-                                  trainer.config.early_stop)["rgb"] for k in range(frames)]
+    renders = [render_image_deformed(trainer.dynamic_field, cams, 0, 0.4 + k * trainer.frame_dt, trainer.sample_step,
+                                     trainer.occupancy, bg, trainer.config.early_stop)["rgb"] for k in range(frames)]
     return float(np.mean([ssim(a, b) for a, b in zip(renders[:-1], renders[1:])]))
 
 
@@ -71,6 +70,8 @@ def run_scene(case: str, budget: float, every: int, dynamic_frames: int) -> dict
     params = trainer.dynamic_field.parameter_count
     return {"case": case, "scene": folder, "size": f"{int(scene.cameras.width[0])}x{int(scene.cameras.height[0])}",
             "budget_min": budget, "train_s": round(fit["seconds"], 1), "steps": fit["steps"],
+            "s_per_step": round(fit["seconds"] / max(fit["steps"], 1), 3),
+            "samples_per_ray": trainer.history[-1]["samples_per_ray"] if trainer.history else None,
             "psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores])),
             "test_frames": len(test), "render_s_per_frame": round(render_s, 1),
             "dynamic_ssim": dynamic_ssim(trainer, int(test[0]), dynamic_frames),
@@ -159,14 +160,17 @@ def report() -> None:
 
     rows = {p.stem: json.loads(p.read_text()) for p in sorted((RESULTS / "dynamic").glob("*.json"))}
     table = Table(title=f"dynamic product (issue 8) — {machine()['machine']}")
-    for col in ("case", "size", "train", "steps", "PSNR", "SSIM", "dyn. SSIM", "Δ params", "object params", "load"):
+    for col in ("case", "size", "train", "steps", "s/step", "samples/ray", "PSNR", "SSIM", "dyn. SSIM", "render s/frame",
+                "Δ params", "object params", "load"):
         table.add_column(col)
     for name, r in rows.items():
         if name in ("compose", "cost"):
             continue
-        table.add_row(name, r["size"], f"{r['train_s'] / 60:.1f} min", str(r["steps"]), f"{r['psnr']:.2f}",
-                      f"{r['ssim']:.3f}", f"{r['dynamic_ssim']:.3f}", f"{r['params']['deformation']:,}",
-                      f"{r['params']['total']:,}", " ".join(f"{v:.1f}" for v in r["load_avg_start"]))
+        spr = r.get("samples_per_ray")
+        table.add_row(name, r["size"], f"{r['train_s'] / 60:.1f} min", str(r["steps"]), f"{r['train_s'] / max(r['steps'], 1):.2f}",
+                      "-" if spr is None else f"{spr:.1f}", f"{r['psnr']:.2f}", f"{r['ssim']:.3f}", f"{r['dynamic_ssim']:.3f}",
+                      f"{r['render_s_per_frame']:.1f}", f"{r['params']['deformation']:,}", f"{r['params']['total']:,}",
+                      " ".join(f"{v:.1f}" for v in r["load_avg_start"]))
     console = Console()
     console.print(table)
     if "compose" in rows:

@@ -207,3 +207,23 @@ def test_train_dynamic_cli_refuses_a_capture_without_times(data_dir, tmp_path, c
     err = capsys.readouterr().err.strip()
     assert code == 1 and "no per-frame times" in err and "\n" not in err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("kept", [0.3, 0.95])
+def test_displace_matches_forward_and_differentiates_only_rows_with_a_gradient(kept):
+    """The renderer's Δ: forward's values, and its parameter gradients, whether the rows with a
+    gradient are gathered (few) or not (most)."""
+    field = random_dynamic()
+    gen = torch.Generator().manual_seed(3)
+    points, times = torch.rand(500, 3, generator=gen) - 0.5, torch.rand(500, generator=gen)
+    weights = torch.randn(500, 3, generator=gen) * (torch.rand(500, 1, generator=gen) < kept)
+    grads = []
+    for fn in (field.deformation.forward, field.deformation.displace):
+        field.zero_grad()
+        delta = fn(points, times)
+        (delta * weights).sum().backward()
+        grads.append((delta.detach(), [p.grad.clone() for p in field.deformation.parameters()]))
+    (d_ref, g_ref), (d_fast, g_fast) = grads
+    torch.testing.assert_close(d_fast, d_ref, atol=1e-6, rtol=1e-6)
+    for a, b in zip(g_fast, g_ref):
+        torch.testing.assert_close(a, b, atol=1e-5 * float(b.abs().max()), rtol=1e-5)

@@ -38,6 +38,34 @@ def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
     return torch.cat([x, torch.sin(angles), torch.cos(angles)], -1)
 
 
+class _MLPRows(torch.autograd.Function):
+    """``tanh(L3(relu(L2(relu(L1(features))))))`` (Δ's MLP, ``features`` needing no gradient) whose
+    backward runs over the rows with a non-zero incoming gradient only, once they are few enough to
+    pay for gathering them (measured: at 60-80 % of the rows, 1.1-1.3x faster than autograd over all
+    and than a second forward on the rows; at 95 % all rows are as fast)."""
+
+    GATHER_BELOW = 0.9  # fraction of rows with a gradient under which they are gathered
+
+    @staticmethod
+    def forward(ctx, features, w1, b1, w2, b2, w3, b3):
+        h1 = torch.addmm(b1, features, w1.T).relu_()
+        h2 = torch.addmm(b2, h1, w2.T).relu_()
+        y = torch.addmm(b3, h2, w3.T).tanh_()
+        ctx.save_for_backward(features, h1, h2, y, w2, w3)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        features, h1, h2, y, w2, w3 = ctx.saved_tensors
+        rows = grad_y.any(-1).nonzero()[:, 0]
+        if len(rows) < _MLPRows.GATHER_BELOW * len(grad_y):
+            grad_y, features, h1, h2, y = grad_y[rows], features[rows], h1[rows], h2[rows], y[rows]
+        g3 = grad_y * (1 - y * y)
+        g2 = (g3 @ w3).mul_(h2 > 0)
+        g1 = (g2 @ w2).mul_(h1 > 0)
+        return None, g1.T @ features, g1.sum(0), g2.T @ h1, g2.sum(0), g3.T @ h2, g3.sum(0)
+
+
 class DeformationField(torch.nn.Module):
     """Δ(x, t): world points ``(P, 3)`` and times ``(P,)`` in [0, 1] -> displacements ``(P, 3)``, world units.
 
@@ -59,13 +87,25 @@ class DeformationField(torch.nn.Module):
     def half_size(self) -> torch.Tensor:
         return 0.5 * (self.box[1] - self.box[0])
 
-    def forward(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    def features(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        """The MLP's input ``(P, input_dim)``: encodings of the points normalised to the region box, and of the times."""
         cfg = self.config
         x = (points - self.box.mean(0)) / self.half_size  # [-1, 1] inside the region box
-        features = torch.cat([positional_encoding(x, cfg.position_frequencies),
-                              positional_encoding(times[:, None].to(x.dtype), cfg.time_frequencies)], -1)
+        return torch.cat([positional_encoding(x, cfg.position_frequencies),
+                          positional_encoding(times[:, None].to(x.dtype), cfg.time_frequencies)], -1)
+
+    def forward(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
         # tanh bounds the displacement: no sample can be sent arbitrarily far into the canonical grid
-        return cfg.max_displacement * torch.tanh(self.mlp(features)) * self.half_size
+        return self.config.max_displacement * torch.tanh(self.mlp(self.features(points, times))) * self.half_size
+
+    def displace(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward`'s values, with a backward for the renderer: it differentiates only the rows
+        whose incoming gradient is non-zero (the samples before a ray stopped; with early termination
+        often far fewer than were evaluated) and never with respect to ``points``."""
+        first, second, last = self.mlp[0], self.mlp[2], self.mlp[4]
+        y = _MLPRows.apply(self.features(points, times), first.weight, first.bias, second.weight, second.bias,
+                           last.weight, last.bias)
+        return self.config.max_displacement * y * self.half_size
 
     @property
     def parameter_count(self) -> int:

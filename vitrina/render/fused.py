@@ -71,6 +71,41 @@ def _basis(dx, dy, dz, degree, basis):
         basis[3] = -SH_RATIO * dx
 
 
+@njit(inline="always", fastmath=True, cache=True)
+def _lookup(density, colour, base, corner_off, w, basis, ncoef, shift, coef, rgb):
+    """One sample's trilinear lookup: returns its raw density plus ``shift`` (the softplus input) and
+    writes its rgb (sigmoid of the SH-weighted colour coefficients) into ``rgb``; ``coef``: scratch."""
+    raw = 0.0
+    for c in range(8):
+        raw += w[c] * density[base + corner_off[c]]
+    for j in range(3 * ncoef):
+        coef[j] = 0.0
+    for c in range(8):
+        idx = base + corner_off[c]
+        for j in range(3 * ncoef):
+            coef[j] += w[c] * colour[idx, j]
+    for ch in range(3):
+        logit = 0.0
+        for j in range(ncoef):
+            logit += basis[j] * coef[ch * ncoef + j]
+        rgb[ch] = 1.0 / (1.0 + math.exp(-logit))
+    return raw + shift
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _d_raw(gr, total, acc, rgb, t, x, trans_next, step):
+    """d loss / d (raw density) of one sample: ``gr`` the ray's output gradient, ``total`` its outputs,
+    ``acc`` its outputs composited up to and including the sample, ``rgb`` the sample's colour,
+    ``t`` its distance, ``x`` its softplus input."""
+    # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
+    gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
+    grest = 0.0
+    for j in range(N_OUT):
+        grest += gr[j] * (total[j] - acc[j])
+    d_sigma = step * (trans_next * gv - grest)
+    return d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
+
+
 @njit(fastmath=True, cache=True)
 def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og,
            step, shift, thr, bg, out, grad_out, grad_density, grad_colour, backward, saved_base, saved):
@@ -103,22 +138,8 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
             break
         base, fx, fy, fz = _corners(px, py, pz, bmin, bsize, r)
         _weights(fx, fy, fz, w)
-        raw = 0.0
-        for c in range(8):
-            raw += w[c] * density[base + corner_off[c]]
-        x = raw + shift
+        x = _lookup(density, colour, base, corner_off, w, basis, ncoef, shift, coef, rgb)
         sigma = x if x > 20.0 else math.log1p(math.exp(x))
-        for j in range(3 * ncoef):
-            coef[j] = 0.0
-        for c in range(8):
-            idx = base + corner_off[c]
-            for j in range(3 * ncoef):
-                coef[j] += w[c] * colour[idx, j]
-        for ch in range(3):
-            logit = 0.0
-            for j in range(ncoef):
-                logit += basis[j] * coef[ch * ncoef + j]
-            rgb[ch] = 1.0 / (1.0 + math.exp(-logit))
         if not backward and count < saved.shape[1]:
             saved_base[ray, count] = base
             rec = saved[ray, count]
@@ -149,13 +170,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
 def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, base, corner_off, basis, ncoef,
                 grad_density, grad_colour):
     """Add one sample's share of the gradient (``acc``: outputs composited up to and including it)."""
-    # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
-    gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
-    grest = 0.0
-    for j in range(N_OUT):
-        grest += gr[j] * (total[j] - acc[j])
-    d_sigma = step * (trans_next * gv - grest)
-    d_raw = d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
+    d_raw = _d_raw(gr, total, acc, rgb, t, x, trans_next, step)
     for c in range(8):
         grad_density[base + corner_off[c]] += w[c] * d_raw
     for ch in range(3):

@@ -2,8 +2,9 @@
 region, the temporal consistency loss L_time (eq. 3) and an optional time-dependent colour gain.
 
 The loop, schedules, occupancy carving and coarse-to-fine growth are :class:`Trainer`'s; this
-subclass changes what a training step renders (the PyTorch joint renderer with per-ray times: the
-fused kernel knows no deformation), keeps the dynamic region always sampled, and adds Δ's optimiser.
+subclass changes what a training step renders (:func:`~vitrina.render.deformed.render_rays_deformed`:
+Numba march and compositing around Δ in PyTorch, per-ray times), keeps the dynamic region always
+sampled, and adds Δ's optimiser.
 
 A run folder is the static one (DESIGN.md, Formats) plus ``checkpoints/field.pt``'s ``extra["dynamic"]``:
 the deformation's config and weights, the appearance gain and the region grid.
@@ -27,7 +28,8 @@ from vitrina.fields.deformation import (DeformationField, DeformationFieldConfig
                                         TimeAppearance, region_from_masks, temporal_loss)
 from vitrina.fields.grid import GridFieldConfig
 from vitrina.fields.regularizers import add_tv_grad
-from vitrina.render.joint import PlacedField, render_image_joint, render_rays_joint
+from vitrina.render.deformed import render_image_deformed, render_rays_deformed
+from vitrina.render.joint import PlacedField
 from vitrina.train.checkpoint import load_field, save_field
 from vitrina.train.run import _write_json, choose_views, evaluate_frames
 from vitrina.train.trainer import TrainConfig, Trainer
@@ -223,8 +225,8 @@ class DynamicTrainer(Trainer):
         idx = torch.randint(0, len(self.rays), (cfg.rays_per_step,), generator=self.generator)
         origins, dirs, target, times = self.rays.origins[idx], self.rays.dirs[idx], self.rays.rgb[idx], self.ray_times[idx]
         dynamic = self.dynamic_field
-        out = render_rays_joint([PlacedField(dynamic, self.occupancy)], origins, dirs, times, self.sample_step,
-                                self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
+        out = render_rays_deformed(dynamic, origins, dirs, times, self.sample_step, self.occupancy,
+                                   self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
         loss = F.mse_loss(out["rgb"], target)
         total = loss
         l_time = 0.0
@@ -236,7 +238,7 @@ class DynamicTrainer(Trainer):
             l_time = l_time_t.item()
         if self.step == 0:
             self.initial_loss = loss.item()
-        self.optimizer.zero_grad(set_to_none=False)
+        self.optimizer.zero_grad(set_to_none=True)  # the kernel's gradient becomes .grad, no copy
         self.deform_optimizer.zero_grad(set_to_none=False)
         total.backward()
         r = self.field.resolution
@@ -267,9 +269,9 @@ class DynamicTrainer(Trainer):
     def render_frame(self, i: int, time: float | None = None) -> np.ndarray:
         """Frame i at its own time (or ``time``), ``(H, W, 3)``."""
         t = float(self.scene.times[i]) if time is None else time
-        return render_image_joint([PlacedField(self.dynamic_field, self.occupancy)], self.scene.cameras, i, t,
-                                  self.sample_step, self.envmap if self.envmap is not None else self.background,
-                                  self.config.early_stop)["rgb"]
+        return render_image_deformed(self.dynamic_field, self.scene.cameras, i, t, self.sample_step, self.occupancy,
+                                     self.envmap if self.envmap is not None else self.background,
+                                     self.config.early_stop)["rgb"]
 
     def dynamic_state(self) -> dict:
         return {"deformation_config": asdict(self.config.deformation), "deformation": self.deformation.state_dict(),
@@ -334,8 +336,8 @@ def dynamic_renderer(run: Path):
     placed, extra = load_dynamic(run)
     background = background_of(extra)
     step = placed.field.canonical.voxel_size * extra.get("step_ratio", 0.5)
-    return lambda cameras, i, time: render_image_joint([placed], cameras, i, time, step, background,
-                                                       extra.get("early_stop", 1e-3))["rgb"]
+    return lambda cameras, i, time: render_image_deformed(placed.field, cameras, i, time, step, placed.occupancy,
+                                                          background, extra.get("early_stop", 1e-3))["rgb"]
 
 
 def load_dynamic_scene(data: Path, image_scale: float) -> Scene:
