@@ -37,13 +37,19 @@ from vitrina.train.trainer import TrainConfig, Trainer
 
 @dataclass
 class DynamicTrainConfig(TrainConfig):
-    rays_per_step: int = 2048  # the PyTorch renderer with Δ costs ~3x the fused kernel per ray
-    # the static trainer's lr 0.3 / 3 decays were measured on static scenes only; the dynamic loop keeps the
-    # schedule it was tuned with
-    lr: float = 0.1
+    # a step's cost is nearly all per ray (Δ's MLP on the region's samples), so the batch trades steps for
+    # gradient noise: at equal rays (1200 x 2048 vs 600 x 4096, lr 0.1) held-out PSNR 24.57 vs 24.77 dB on
+    # dnerf_collision, 24.51 vs 22.90 on dnerf_deformation
+    rays_per_step: int = 2048
+    # not the static default (0.3, 3 decays, measured on static scenes). 1200 steps of 2048 rays, held-out
+    # PSNR / SSIM on collision and deformation: lr 0.1 / 22 decays 24.57 / 0.965, 24.51 / 0.938;
+    # 0.2 / 22: 24.88 / 0.962, 25.76 / 0.941; 0.3 / 22: 23.75 / 0.957, 26.53 / 0.945; 0.3 / 3: 22.97 / 0.938
+    # (Δ learns no motion), 26.14 / 0.913
+    lr: float = 0.2
     lr_decays: int = 22
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
-    # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M
+    # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M. Growing sooner
+    # ((0.1, 72), (0.25, 104)) measured worse: collision 24.21 vs 24.57 dB at 1200 steps, lr 0.1
     resolution_schedule: tuple = ((0.0, 48), (0.2, 72), (0.45, 104))
     # the static priors do not hold for a moving product: its label maps are object ids, not the
     # product / stand / background classes; SfM points and their depth see only what stands still
@@ -60,6 +66,8 @@ class DynamicTrainConfig(TrainConfig):
     region_box: tuple | None = None  # ((x0, y0, z0), (x1, y1, z1)) world units, for region="box"
     region_resolution: int = 32
     occupancy_times: int = 6  # times at which the deformed density is probed for the region's occupancy
+    # the static default's 300 / 100 measured no better (1200 steps, lr 0.1: collision 24.90 vs 24.57 dB,
+    # deformation 24.27 vs 24.51); an update costs ~0.3 s (Δ at occupancy_times times on the region's cells)
     occupancy_warmup: int = 150
     occupancy_every: int = 50
     dynamic_labels: tuple | None = None  # label values that move (None: "product" if named, else all but 0)
