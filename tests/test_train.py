@@ -82,10 +82,28 @@ def test_loss_phases_and_learning_rate_schedule(small_scene):
     trainer = _trainer(small_scene, init_from_points=False, depth_prior=False)
     assert trainer.loss_weights(0.0) == trainer.loss_weights(0.39) == (0.5, 0.4, 0.1)
     assert trainer.loss_weights(0.41) == trainer.loss_weights(1.0) == (0.3, 0.6, 0.1)
-    assert trainer.learning_rate(0.0) == pytest.approx(0.3)
-    assert trainer.learning_rate(0.34) == pytest.approx(0.3 * 0.9)  # 3 decays over the budget
-    assert trainer.learning_rate(0.5) == pytest.approx(0.3 * 0.9)
-    assert trainer.learning_rate(0.999) == pytest.approx(0.3 * 0.9 ** 2)
+    assert trainer.learning_rate(0.0) == pytest.approx(0.1)
+    assert trainer.learning_rate(0.34) == pytest.approx(0.1 * 0.9)  # 3 decays over the budget
+    assert trainer.learning_rate(0.5) == pytest.approx(0.1 * 0.9)
+    assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 2)
+    trainer._train_step(trainer.learning_rate(0.5), 0.5)
+    lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
+    assert lrs[id(trainer.field.density)] == pytest.approx(1.0 * 0.9)  # density moves 10x faster
+    assert lrs[id(trainer.field.colour)] == pytest.approx(0.1 * 0.9)
+
+
+def test_opacity_entropy_makes_rays_end_on_a_surface_or_pass(small_scene):
+    """The fog regulariser: after equal training, the rays' opacities are closer to 0 or 1."""
+    from vitrina.render.views import render_image
+
+    entropies = {}
+    for weight in (0.0, 1.0):
+        trainer = _trainer(small_scene, init_from_points=False, max_steps=150, opacity_entropy=weight)
+        trainer.fit()
+        o = np.clip(render_image(trainer.field, small_scene.cameras, 0, trainer.sample_step, trainer.occupancy,
+                                 trainer.envmap, trainer.config.early_stop)["opacity"], 1e-5, 1 - 1e-5)
+        entropies[weight] = float(np.mean(-o * np.log(o) - (1 - o) * np.log(1 - o)))
+    assert entropies[1.0] < 0.7 * entropies[0.0], entropies  # measured 0.55 vs 0.0001
 
 
 def test_convergence_stops_training_after_a_tail(small_scene):
@@ -93,7 +111,7 @@ def test_convergence_stops_training_after_a_tail(small_scene):
                        converge_window=20, converge_tol=10.0, converge_tail=7)  # any change counts as converged
     fit = trainer.fit()
     assert fit["converged_at"] == 40 and fit["steps"] == 47
-    assert trainer.learning_rate(0.0) == pytest.approx(0.03)  # the tail runs at a tenth of the rate
+    assert trainer.learning_rate(0.0) == pytest.approx(0.01)  # the tail runs at a tenth of the rate
 
 
 def test_growth_carries_the_optimiser_moments(small_scene):

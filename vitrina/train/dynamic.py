@@ -47,6 +47,9 @@ class DynamicTrainConfig(TrainConfig):
     # (Δ learns no motion), 26.14 / 0.913
     lr: float = 0.2
     lr_decays: int = 22
+    # the static loop's density lr and fog entropy were measured on static scenes only
+    density_lr: float | None = None
+    opacity_entropy: float = 0.0
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
     # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M. Growing sooner
     # ((0.1, 72), (0.25, 104)) measured worse: collision 24.21 vs 24.57 dB at 1200 steps, lr 0.1
@@ -227,7 +230,7 @@ class DynamicTrainer(Trainer):
         cfg = self.config
         gamma = self.loss_weights(progress)[2]
         for group in self.optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group["lr_scale"]
         for group in self.deform_optimizer.param_groups:
             group["lr"] = cfg.deformation_lr * lr / cfg.lr
         idx = torch.randint(0, len(self.rays), (cfg.rays_per_step,), generator=self.generator)

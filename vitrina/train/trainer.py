@@ -49,14 +49,18 @@ class TrainConfig:
     # (fraction of the budget, grid resolution): coarse-to-fine growth
     resolution_schedule: tuple = ((0.0, 64), (0.15, 96), (0.35, 128), (0.55, 160))
     field: GridFieldConfig = field(default_factory=GridFieldConfig)
-    # Adam on raw density / colour logits. lr 0.3 and 3 decays by measurement: lego-20, 1500 steps,
-    # held-out PSNR 21.16 at lr 0.1 with 22 decays (ending at 0.1 x lr), 22.41 with 3, 23.16 at lr 0.2
-    # and 3 decays, 23.38 at lr 0.3 and 3 (train views 22.7 -> 25.4: the grid was under-fitted)
-    lr: float = 0.3
+    # Adam on raw colour logits (lr) and raw density (density_lr). By measurement on lego-20, 1500 steps,
+    # 4 test views, one thread: one lr for both, 0.1 with 22 decays (ending at 0.1 x lr): 21.16 dB;
+    # 0.3 with 3 decays: 23.38 (train views 25.4: under-fitted). Density needs the larger steps: a
+    # sharp surface is ~100 raw units deep at 160^3, colour logits a few. Density 1.0 with colour 0.3:
+    # 24.05; colour 0.1: 24.52 (with the entropy below); 0.05: 24.46. Density 2.0+ fills the box with
+    # faint fog at each growth stage (occupancy 0.9, 140+ samples a ray); 1.5: 24.64 but 18 % slower.
+    lr: float = 0.1
     # the paper's "x0.9 every 1000 steps", scaled to the budget: lr drops x lr_decay at lr_decays
-    # evenly spaced points of it (3: a 10-minute budget runs ~3000-4000 steps here)
+    # evenly spaced points of it. 3 by measurement: at 5000 steps 25.06 dB with 3, 24.91 with 22
     lr_decay: float = 0.9
     lr_decays: int = 3
+    density_lr: float | None = 1.0  # None: lr
     # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
     phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
     appearance_loss: str = "mse"  # "mse" or "l1"
@@ -70,6 +74,10 @@ class TrainConfig:
     tv_density: float = 6e-4
     tv_colour: float = 6e-3
     tv_voxels: int = 20_000
+    # + opacity_entropy * the mean binary entropy of the rays' opacities: a ray should end on a surface
+    # or pass through to the background, not in a fog. lego-20, 1500 steps, density lr 1.0: 0 -> 24.05 dB,
+    # 39.7 samples a ray, 162 CPU s; 0.1 -> 24.08, 26.5, 120 s; 0.3 -> 22.61, 23.1, 103 s
+    opacity_entropy: float = 0.1
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
@@ -290,8 +298,11 @@ class Trainer:
         self.optimizer.state.update(envmap_state)
 
     def _make_optimizer(self):
-        params = list(self.field.parameters()) + (list(self.envmap.parameters()) if self.envmap else [])
-        return torch.optim.Adam(params, lr=self.config.lr, betas=(0.9, 0.99), fused=True)
+        cfg = self.config
+        rest = [self.field.colour] + (list(self.envmap.parameters()) if self.envmap else [])
+        density_scale = 1.0 if cfg.density_lr is None else cfg.density_lr / cfg.lr
+        groups = [{"params": [self.field.density], "lr_scale": density_scale}, {"params": rest, "lr_scale": 1.0}]
+        return torch.optim.Adam(groups, lr=cfg.lr, betas=(0.9, 0.99), fused=True)
 
     def background_for(self, dirs: torch.Tensor) -> torch.Tensor:
         """``(3,)`` constant or ``(N, 3)`` per ray from the environment map."""
@@ -387,7 +398,7 @@ class Trainer:
         cfg, rays = self.config, self.rays
         alpha, beta, gamma = self.loss_weights(progress)
         for group in self.optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group["lr_scale"]
         idx = rays.indices(cfg.rays_per_step, self.generator)
         depth_idx = None
         if rays.depth is not None and alpha > 0 and cfg.depth_rays_per_step > 0:
@@ -409,6 +420,10 @@ class Trainer:
         else:
             appearance = per_ray.mean()
         loss = beta * appearance
+        if cfg.opacity_entropy > 0:
+            o = out["opacity"].clamp(1e-5, 1 - 1e-5)
+            entropy = -(o * o.log() + (1 - o) * (1 - o).log()).mean()
+            loss = loss + gamma * cfg.opacity_entropy * entropy
         geometry = 0.0
         if depth_idx is not None:
             c = rays.depth_confidence[depth_idx]
