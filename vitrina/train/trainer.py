@@ -8,7 +8,8 @@ is back-propagated through it:
   (product 0.7, stand 0.2, background 0.1) when the scene has label maps;
 - ``L_geo``: the rendered ray distance against the depth prior of :mod:`vitrina.priors` (sparse SfM
   points, confident; the Poisson surface through them, less so), in units of the scene box;
-- ``L_reg``: total variation of density and colour, added to the gradient directly.
+- ``L_reg``: total variation of density and colour (added to the gradient directly) and the binary
+  entropy of each ray's opacity (against sparse-view fog).
 
 alpha, beta, gamma follow the two phases of ``phases`` (geometry first, then appearance). The grid
 grows coarse to fine on a schedule of the budget, the learning rate drops x0.9 ``lr_decays`` times
