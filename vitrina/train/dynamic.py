@@ -47,9 +47,10 @@ class DynamicTrainConfig(TrainConfig):
     # (Δ learns no motion), 26.14 / 0.913
     lr: float = 0.2
     lr_decays: int = 22
-    # the static loop's density lr and fog entropy were measured on static scenes only
-    density_lr: float | None = None
-    opacity_entropy: float = 0.0
+    # the static loop's separate density lr pays here too: 1200 steps, held-out PSNR / SSIM with 1.0 vs
+    # lr: deformation 26.70 / 0.946 vs 25.81 / 0.941, collision 26.34 / 0.959 vs 25.60 / 0.962
+    density_lr: float | None = 1.0
+    opacity_entropy: float = 0.0  # the dynamic loop has no opacity entropy term (not measured here)
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
     # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M. Growing sooner
     # ((0.1, 72), (0.25, 104)) measured worse: collision 24.21 vs 24.57 dB at 1200 steps, lr 0.1
