@@ -26,8 +26,8 @@ def test_held_out_product_psnr(trained):
         learned.append(psnr(trainer.render_frame(i), gt, product))
         baseline.append(psnr(before, gt, product))
     assert trainer.step == 700 and trainer.field.resolution == 80
-    assert np.mean(learned) >= 17.0, learned  # 18.2 dB measured; 10.x untrained
-    assert np.mean(learned) >= np.mean(baseline) + 3.0, (learned, baseline)  # untrained: 14.7 dB
+    assert np.mean(learned) >= 22.0, learned  # 24.5 dB measured (18.2 before the density lr and entropy)
+    assert np.mean(learned) >= np.mean(baseline) + 3.0, (learned, baseline)  # untrained: 16.6 dB
 
 
 def test_occupancy_carves_empty_space(trained):
