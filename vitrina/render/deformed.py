@@ -28,14 +28,14 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 import torch
 from numba import njit, prange
 
-from vitrina.render.fused import N_OUT, _basis, _corners, _d_raw, _lookup, _occupied, _weights
+from vitrina.render.fused import (N_OUT, _basis, _corners, _d_raw, _lookup, _occupied, _weights, background_grad,
+                                  grid_grad_buffers, sum_grid_grads)
 from vitrina.render.sampling import OccupancyGrid, ray_box
-from vitrina.render.views import camera_rays
+from vitrina.render.views import image_from_rays
 
 DISPLACE_BATCH = 65536  # region samples per MLP call without gradients (bounds the activations' memory)
 
@@ -271,21 +271,14 @@ class _PointsRender(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out, _grad_used):
         density, colour, points, gain = ctx.saved_tensors
-        n_chunks = numba.get_num_threads()
-        grad_d = np.zeros((n_chunks, density.shape[0]), np.float32)
-        grad_c = np.zeros((n_chunks,) + tuple(colour.shape), np.float32)
+        grad_d, grad_c = grid_grad_buffers(density, colour)
         grad_p = np.zeros(tuple(points.shape), np.float32)
         grad_g = np.zeros(tuple(gain.shape), np.float32)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
         _backward(*_kernel_args(ctx.args, density, colour, points, gain), np.zeros((1, 3), np.float32), ctx.out,
                   ctx.used, gr, grad_d, grad_c, grad_p, grad_g)
-        for k in range(1, n_chunks):  # in place: numpy's sum(0) over huge arrays is 5-20x slower here
-            grad_d[0] += grad_d[k]
-            grad_c[0] += grad_c[k]
-        # the background shows through what the ray leaves: d rgb / d background = 1 - opacity
-        grad_bg = grad_out[:, :3] * (1.0 - torch.from_numpy(ctx.out[:, 4:5]))
-        return (torch.from_numpy(grad_d[0]).view_as(density), torch.from_numpy(grad_c[0]), torch.from_numpy(grad_p),
-                torch.from_numpy(grad_g), grad_bg, None)
+        return (*sum_grid_grads(grad_d, grad_c, density), torch.from_numpy(grad_p), torch.from_numpy(grad_g),
+                background_grad(grad_out, ctx.out), None)
 
 
 # ---- the entry point -----------------------------------------------------------------------------------
@@ -353,20 +346,11 @@ def render_rays_deformed(field, origins: torch.Tensor, dirs: torch.Tensor, times
             "samples_per_ray": float(used.sum()) / max(n, 1)}
 
 
-@torch.no_grad()
 def render_image_deformed(field, cameras, i: int, time: float, step: float, occupancy: OccupancyGrid | None,
                           background, early_stop: float = 1e-3, chunk: int = 65536) -> dict[str, np.ndarray]:
-    """Camera i at ``time`` in [0, 1] -> ``rgb (H, W, 3)`` in [0, 1], ``opacity (H, W)`` (as
+    """Camera i at ``time`` in [0, 1] -> ``rgb (H, W, 3)`` in [0, 1], ``depth``, ``opacity (H, W)`` (as
     :func:`~vitrina.render.joint.render_image_joint` of the one object). ``background``: a ``(3,)``
     colour or a function of unit ray directions ``(N, 3) -> (N, 3)``."""
-    origins, dirs, _ = camera_rays(cameras, i)
-    parts = []
-    for a in range(0, len(origins), chunk):
-        o, d = origins[a:a + chunk], dirs[a:a + chunk]
-        bg = background(d) if callable(background) else background
-        parts.append(render_rays_deformed(field, o, d, torch.full((len(o),), float(time)), step, occupancy, bg,
-                                          early_stop=early_stop))
-    h, w = int(cameras.height[i]), int(cameras.width[i])
-    rgb = torch.cat([p["rgb"] for p in parts]).clamp(0, 1).view(h, w, 3).numpy()
-    opacity = torch.cat([p["opacity"] for p in parts]).view(h, w).numpy()
-    return {"rgb": rgb, "opacity": opacity}
+    return image_from_rays(lambda o, d, bg: render_rays_deformed(field, o, d, torch.full((len(o),), float(time)), step,
+                                                                 occupancy, bg, early_stop=early_stop),
+                           cameras, i, background, chunk)

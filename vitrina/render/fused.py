@@ -262,18 +262,32 @@ class _FusedRender(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out, _grad_counts):
         density, colour = ctx.saved_tensors
-        n_chunks = numba.get_num_threads()
-        grad_d = np.zeros((n_chunks, density.shape[0]), np.float32)
-        grad_c = np.zeros((n_chunks,) + tuple(colour.shape), np.float32)
+        grad_d, grad_c = grid_grad_buffers(density, colour)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
         _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c, ctx.counts,
                   *ctx.saved)
-        for k in range(1, n_chunks):  # in place: numpy's sum(0) over huge arrays is 5-20x slower here
-            grad_d[0] += grad_d[k]
-            grad_c[0] += grad_c[k]
-        # the background shows through what the ray leaves: d rgb / d background = 1 - opacity
-        grad_bg = grad_out[:, :3] * (1.0 - torch.from_numpy(ctx.out[:, 4:5]))
-        return torch.from_numpy(grad_d[0]).view_as(density), torch.from_numpy(grad_c[0]), grad_bg, None
+        return (*sum_grid_grads(grad_d, grad_c, density), background_grad(grad_out, ctx.out), None)
+
+
+def grid_grad_buffers(density: torch.Tensor, colour: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Zeroed per-thread gradient buffers of a grid, ``(threads, R^3)`` and ``(threads, R^3, C)``: each
+    backward chunk of rays accumulates into its own, so no two threads add into the same voxel."""
+    n_chunks = numba.get_num_threads()
+    return (np.zeros((n_chunks, density.shape[0]), np.float32),
+            np.zeros((n_chunks,) + tuple(colour.shape), np.float32))
+
+
+def sum_grid_grads(grad_d: np.ndarray, grad_c: np.ndarray, density: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The buffers of :func:`grid_grad_buffers` summed: the gradients of density (shaped like it) and colour."""
+    for k in range(1, grad_d.shape[0]):  # in place: numpy's sum(0) over huge arrays is 5-20x slower here
+        grad_d[0] += grad_d[k]
+        grad_c[0] += grad_c[k]
+    return torch.from_numpy(grad_d[0]).view_as(density), torch.from_numpy(grad_c[0])
+
+
+def background_grad(grad_out: torch.Tensor, out: np.ndarray) -> torch.Tensor:
+    """The background shows through what the ray leaves: d rgb / d background = 1 - opacity (``out[:, 4]``)."""
+    return grad_out[:, :3] * (1.0 - torch.from_numpy(out[:, 4:5]))
 
 
 def _kernel_args(args, density, colour):

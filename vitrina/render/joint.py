@@ -24,7 +24,7 @@ from vitrina.cameras import Cameras
 from vitrina.fields.deformation import DeformedField
 from vitrina.render.composite import composite, transmittance_mask
 from vitrina.render.sampling import OccupancyGrid, sample_rays
-from vitrina.render.views import camera_rays
+from vitrina.render.views import image_from_rays
 
 
 @dataclass
@@ -151,20 +151,12 @@ def render_rays_joint(objects: list[PlacedField], origins: torch.Tensor, dirs: t
     return out
 
 
-@torch.no_grad()
 def render_image_joint(objects: list[PlacedField], cameras: Cameras, i: int, time: float, step: float,
                        background: Callable[[torch.Tensor], torch.Tensor] | torch.Tensor,
                        early_stop: float = 1e-3, blend: float | None = None,
                        chunk: int = 16384) -> dict[str, np.ndarray]:
-    """Camera i at ``time`` in [0, 1] -> ``rgb (H, W, 3)`` in [0, 1], ``opacity (H, W)``."""
-    origins, dirs, _ = camera_rays(cameras, i)
-    parts = []
-    for a in range(0, len(origins), chunk):
-        o, d = origins[a:a + chunk], dirs[a:a + chunk]
-        bg = background(d) if callable(background) else background
-        parts.append(render_rays_joint(objects, o, d, torch.full((len(o),), float(time)), step, bg,
-                                       early_stop=early_stop, blend=blend))
-    h, w = int(cameras.height[i]), int(cameras.width[i])
-    rgb = torch.cat([p["rgb"] for p in parts]).clamp(0, 1).view(h, w, 3).numpy()
-    opacity = torch.cat([p["opacity"] for p in parts]).view(h, w).numpy()
-    return {"rgb": rgb, "opacity": opacity}
+    """Camera i at ``time`` in [0, 1] -> ``rgb (H, W, 3)`` in [0, 1], ``depth``, ``opacity (H, W)``
+    (:func:`~vitrina.render.views.image_from_rays`)."""
+    return image_from_rays(lambda o, d, bg: render_rays_joint(objects, o, d, torch.full((len(o),), float(time)), step,
+                                                              bg, early_stop=early_stop, blend=blend),
+                           cameras, i, background, chunk)
