@@ -50,7 +50,7 @@ class DynamicTrainConfig(TrainConfig):
     # the static loop's separate density lr pays here too: 1200 steps, held-out PSNR / SSIM with 1.0 vs
     # lr: deformation 26.70 / 0.946 vs 25.81 / 0.941, collision 26.34 / 0.959 vs 25.60 / 0.962
     density_lr: float | None = 1.0
-    opacity_entropy: float = 0.0  # the dynamic loop has no opacity entropy term (not measured here)
+    opacity_entropy: float = 0.0  # the static default (0.1) is not measured on dynamic scenes
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
     # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M. Growing sooner
     # ((0.1, 72), (0.25, 104)) measured worse: collision 24.21 vs 24.57 dB at 1200 steps, lr 0.1
@@ -230,8 +230,7 @@ class DynamicTrainer(Trainer):
     def _train_step(self, lr: float, progress: float = 0.0) -> dict:
         cfg = self.config
         gamma = self.loss_weights(progress)[2]
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr * group["lr_scale"]
+        self._set_learning_rate(lr)
         for group in self.deform_optimizer.param_groups:
             group["lr"] = cfg.deformation_lr * lr / cfg.lr
         idx = torch.randint(0, len(self.rays), (cfg.rays_per_step,), generator=self.generator)
@@ -240,7 +239,7 @@ class DynamicTrainer(Trainer):
         out = render_rays_deformed(dynamic, origins, dirs, times, self.sample_step, self.occupancy,
                                    self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
         loss = F.mse_loss(out["rgb"], target)
-        total = loss
+        total = loss + gamma * self._opacity_entropy(out["opacity"])
         l_time = 0.0
         if cfg.time_weight > 0 and self.frame_dt > 0:
             pts = self.region_points(cfg.time_points)

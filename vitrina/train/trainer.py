@@ -398,8 +398,7 @@ class Trainer:
     def _train_step(self, lr: float, progress: float = 0.0) -> dict:
         cfg, rays = self.config, self.rays
         alpha, beta, gamma = self.loss_weights(progress)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr * group["lr_scale"]
+        self._set_learning_rate(lr)
         idx = rays.indices(cfg.rays_per_step, self.generator)
         depth_idx = None
         if rays.depth is not None and alpha > 0 and cfg.depth_rays_per_step > 0:
@@ -420,11 +419,7 @@ class Trainer:
             appearance = (w * per_ray).sum() / w.sum().clamp(min=1e-8)
         else:
             appearance = per_ray.mean()
-        loss = beta * appearance
-        if cfg.opacity_entropy > 0:
-            o = out["opacity"].clamp(1e-5, 1 - 1e-5)
-            entropy = -(o * o.log() + (1 - o) * (1 - o).log()).mean()
-            loss = loss + gamma * cfg.opacity_entropy * entropy
+        loss = beta * appearance + gamma * self._opacity_entropy(out["opacity"])
         geometry = 0.0
         if depth_idx is not None:
             c = rays.depth_confidence[depth_idx]
@@ -446,6 +441,18 @@ class Trainer:
         return {"loss": loss.item() + tv, "appearance": appearance.item(), "geometry": geometry, "tv": tv,
                 "psnr": -10 * math.log10(max(mse, 1e-10)), "resolution": r,
                 "samples_per_ray": out["samples_per_ray"], "occupied": self.occupancy.fraction, "lr": lr}
+
+    def _set_learning_rate(self, lr: float) -> None:
+        """``lr`` on colour (and the environment map), scaled per param group (density: ``density_lr``)."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr * group["lr_scale"]
+
+    def _opacity_entropy(self, opacity: torch.Tensor) -> torch.Tensor | float:
+        """``opacity_entropy`` x the mean binary entropy of the rays' ``opacity (N,)`` (0 when off)."""
+        if self.config.opacity_entropy <= 0:
+            return 0.0
+        o = opacity.clamp(1e-5, 1 - 1e-5)
+        return self.config.opacity_entropy * -(o * o.log() + (1 - o) * (1 - o).log()).mean()
 
     def state_dict(self) -> dict:
         """Everything but the field itself that a resumed run needs."""
