@@ -91,7 +91,7 @@ def run_compose(budget: float) -> dict:
     with tempfile.TemporaryDirectory(prefix="vitrina-compose-") as tmp:
         tmp = Path(tmp)
         inputs = make_synth_composition(tmp / "data", SynthConfig(product="watch", width=200, height=150), n_frames=30)
-        train_run(inputs.static, tmp / "room_run", TrainConfig(budget_minutes=budget), log=lambda r: None)
+        train_run(inputs.static, tmp / "room_run", TrainConfig(budget_minutes=budget, box="points"), log=lambda r: None)
         train_dynamic_run(inputs.dynamic, tmp / "product_run", DynamicTrainConfig(budget_minutes=budget),
                           holdout_views="::5", log=lambda r: None)
         report = compose_runs(tmp / "room_run", tmp / "product_run", inputs.markers, tmp / "composition")

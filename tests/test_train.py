@@ -125,3 +125,27 @@ def test_growth_carries_the_optimiser_moments(small_scene):
     assert new.shape == (95 ** 3, 1) and float(new.min()) >= 0.0
     assert np.allclose(new.view(95, 95, 95)[::2, ::2, ::2].reshape(-1, 1).numpy(), old.numpy(), atol=1e-7)
     assert int(trainer.optimizer.state[trainer.field.density]["step"]) == 5
+
+
+def test_box_around_the_points_lets_the_field_hold_the_room(small_scene):
+    """A room's walls lie outside the scene box: only a field box around the sparse points can hold them
+    (the environment map is at infinity, so walls it explains smear in views it was not fitted on)."""
+    from vitrina.errors import VitrinaError
+
+    points = small_scene.points
+    scores = {}
+    for box in ("scene", "points"):
+        trainer = _trainer(small_scene, box=box, max_steps=300, resolution_schedule=((0.0, 64),))
+        if box == "points":
+            lo, hi = trainer.box.numpy()
+            inside = ((points >= lo) & (points <= hi)).all(-1).mean()
+            assert inside >= 0.99 and (lo <= small_scene.scene_box[0]).all() and (hi >= small_scene.scene_box[1]).all()
+        trainer.fit()
+        i = int(small_scene.splits["test"][0])
+        room = small_scene.load_mask(i) == 0
+        scores[box] = psnr(trainer.render_frame(i), small_scene.load_image(i), room)
+    assert scores["points"] >= scores["scene"] + 2.0, scores
+    bare = render_static(SynthConfig(product="watch", width=40, height=30, n_views=4, n_test=0, seed=3))
+    bare.points = None
+    with pytest.raises(VitrinaError, match="--box points needs"):
+        _trainer(bare, box="points")

@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--max-steps", type=int, default=100_000, help="step budget (default 100000)")
     train.add_argument("--train-views", help="frames of the train split to use: a slice a:b:c or a list 0,5,10")
     train.add_argument("--holdout-views", help="frames of the train split to hold out and render at the end")
+    train.add_argument("--box", choices=["scene", "points"], default="scene",
+                       help="the field's box: the scene box (default), or around the sparse points, for a room "
+                            "whose walls and floor belong to the scene (e.g. the static side of vitrina compose)")
     train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0, help="1: view-dependent colour")
     train.add_argument("--priors", default="init,poisson", metavar="LIST",
                        help="priors to use: a comma list of init (start from the points), poisson (densify them), "
@@ -128,7 +131,7 @@ def cmd_train(args) -> int:
     from vitrina.train import TrainConfig
     from vitrina.train.run import train_run
 
-    config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps,
+    config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box,
                          field=GridFieldConfig(sh_degree=args.sh_degree), **_prior_switches(args.priors))
     summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
                         args.overwrite, args.checkpoint_every, log=_progress_line)
@@ -166,7 +169,7 @@ def _train_dynamic(args) -> int:
     from vitrina.train.dynamic import DynamicTrainConfig, train_dynamic_run
 
     region = "scene" if args.deform_everywhere else ("box" if args.dynamic_box else "auto")
-    config = DynamicTrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps,
+    config = DynamicTrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box,
                                 field=GridFieldConfig(sh_degree=args.sh_degree), region=region,
                                 region_box=_parse_box(args.dynamic_box, "--dynamic-box") if args.dynamic_box else None,
                                 time_weight=0.0 if args.no_time_loss else DynamicTrainConfig.time_weight,

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from vitrina.datasets import BACKGROUND, PRODUCT, STAND, Scene
+from vitrina.errors import VitrinaError
 from vitrina.fields.background import EnvironmentMap
 from vitrina.fields.grid import GridField, GridFieldConfig
 from vitrina.fields.regularizers import add_tv_grad
@@ -90,10 +91,18 @@ class TrainConfig:
     # (real captures); "auto": constant for Blender / D-NeRF style data, envmap otherwise
     background: str = "auto"
     envmap_height: int = 64
-    # the field's box is the scene box scaled about its centre: real captures have a stand and a table
-    # reaching out of the product box, which an environment map at infinity cannot explain
-    # (None: 1.0 with a constant background, 1.5 with an environment map; measured on synth: +1.6 dB)
+    # the field's box. "scene": the scene box scaled about its centre by box_scale; "points": the box
+    # around the sparse points (0.5th-99.5th percentile, grown by box_margin of its size each side) and
+    # the scene box, for a capture whose surroundings are part of the scene: a room the product will be
+    # composed into. Measured on the synth composition's room (3 minutes, scored from the clip's cameras
+    # outside the product): 18.59 dB with "scene" (walls and floor left to the environment map, which is
+    # at infinity and smears them) vs 27.13 with "points"
+    box: str = "scene"
+    # real captures have a stand and a table reaching out of the product box, which an environment map
+    # at infinity cannot explain (None: 1.0 with a constant background, 1.5 with an environment map;
+    # measured on synth: +1.6 dB)
     box_scale: float | None = None
+    box_margin: float = 0.02
     # geometric initialisation from the scene's sparse points: outlier filter + Poisson surface ->
     # dense points (geometry_prior); cells within `init_radius` cells of a point start occupied, denser
     # and with the point's colour, the rest start empty (off when the scene has no points)
@@ -139,10 +148,9 @@ class Trainer:
         if kind == "auto":
             kind = "constant" if scene.format in ("blender", "dnerf", "dnerf-npz") else "envmap"
         self.envmap = EnvironmentMap(config.envmap_height) if kind == "envmap" else None
-        scale = config.box_scale if config.box_scale is not None else (1.5 if self.envmap else 1.0)
-        box = torch.as_tensor(scene.scene_box, dtype=torch.float32)
-        centre, half = box.mean(0), 0.5 * (box[1] - box[0]) * scale
-        self.box = torch.stack([centre - half, centre + half])
+        self.notes: list[str] = []  # what the priors did, for the log
+        points, colors = self._sparse_points()
+        self.box = self._field_box(points)
         self.background = torch.as_tensor(scene.background, dtype=torch.float32)
         weights = dict(zip((BACKGROUND, STAND, PRODUCT), config.semantic_weights)) if config.semantic_weights else None
         self.rays = build_ray_bank(scene, self.train_frames, weights)
@@ -150,12 +158,10 @@ class Trainer:
         self.field = GridField(config.field, self.box, resolution=first_res)
         self.occupancy = OccupancyGrid(self.box, config.occupancy_resolution)
         self.extent = float((self.box[1] - self.box[0]).max())  # scene units per unit of L_geo
-        self.notes: list[str] = []  # what the priors did, for the log
         self.notes.append("semantic weights: " + ("per class from the label maps" if self.rays.weight is not None
                           else "off (no label maps)" if config.semantic_weights else "off"))
         self.prior = None
         self.initialised_from_points = False
-        points, colors = self._sparse_points()
         points = None if points is None else np.asarray(points, dtype=np.float32)
         has_points = points is not None and len(points) > 0
         if not (config.init_from_points or (config.geometry_prior and config.depth_prior)):
@@ -220,10 +226,30 @@ class Trainer:
                 column[known.reshape(-1)] = logit[0, c].reshape(-1)[known.reshape(-1)]
         return True
 
+    def _field_box(self, points) -> torch.Tensor:
+        """The field's ``(2, 3)`` box for ``config.box`` (see :class:`TrainConfig`)."""
+        cfg = self.config
+        box = torch.as_tensor(self.scene.scene_box, dtype=torch.float32)
+        if cfg.box == "scene":
+            scale = cfg.box_scale if cfg.box_scale is not None else (1.5 if self.envmap else 1.0)
+            centre, half = box.mean(0), 0.5 * (box[1] - box[0]) * scale
+            return torch.stack([centre - half, centre + half])
+        if cfg.box != "points":
+            raise VitrinaError(f"unknown field box {cfg.box!r}: use scene or points")
+        if points is None or len(points) < 50:
+            raise VitrinaError("--box points needs the scene's sparse points (50 or more); "
+                               "this capture has none: use the default --box scene")
+        lo, hi = np.percentile(np.asarray(points, np.float64), [0.5, 99.5], axis=0)
+        margin = cfg.box_margin * (hi - lo)
+        lo = np.minimum(lo - margin, box[0].numpy())
+        hi = np.maximum(hi + margin, box[1].numpy())
+        self.notes.append(f"field box: around the sparse points, {np.round(lo, 2).tolist()} to {np.round(hi, 2).tolist()}")
+        return torch.as_tensor(np.stack([lo, hi]), dtype=torch.float32)
+
     def _sparse_points(self):
-        """``(points (P, 3), colors (P, 3) uint8)`` for the priors, or ``(None, None)``."""
+        """``(points (P, 3), colors (P, 3) uint8)`` for the priors and ``box="points"``, or ``(None, None)``."""
         cfg, scene = self.config, self.scene
-        if not (cfg.init_from_points or (cfg.geometry_prior and cfg.depth_prior)):
+        if not (cfg.init_from_points or (cfg.geometry_prior and cfg.depth_prior) or cfg.box == "points"):
             return None, None
         if cfg.points == "scene" or (cfg.points == "auto" and scene.points is not None and len(scene.points)):
             return scene.points, scene.point_colors
