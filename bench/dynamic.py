@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vitrina.datasets import load
+from vitrina.datasets import PRODUCT, load
 from vitrina.evaluate import psnr, ssim
 from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer, resize_scene
 
@@ -92,10 +92,11 @@ def run_compose(budget: float) -> dict:
         tmp = Path(tmp)
         inputs = make_synth_composition(tmp / "data", SynthConfig(product="watch", width=200, height=150), n_frames=30)
         train_run(inputs.static, tmp / "room_run", TrainConfig(budget_minutes=budget, box="points"), log=lambda r: None)
-        train_dynamic_run(inputs.dynamic, tmp / "product_run", DynamicTrainConfig(budget_minutes=budget),
+        train_dynamic_run(inputs.dynamic, tmp / "product_run", DynamicTrainConfig(budget_minutes=budget, matte=True),
                           holdout_views="::5", log=lambda r: None)
         report = compose_runs(tmp / "room_run", tmp / "product_run", inputs.markers, tmp / "composition")
         held = eval_composition(tmp / "composition", inputs.truth, "train", 5, tmp / "eval")
+        regions = composite_by_region(tmp / "eval", inputs.truth)
         fixed = eval_composition_blend(tmp / "composition", inputs.truth, tmp / "eval_blend")
         truth_sim = inputs.similarity
     return {"case": "compose", "budget_min_each": budget,
@@ -103,7 +104,7 @@ def run_compose(budget: float) -> dict:
             "reprojection_max_px": report["alignment"]["reprojection"]["max_px"],
             "inliers": int(sum(report["inliers"])), "markers": len(report["inliers"]),
             "scale_error": abs(report["similarity"]["scale"] - 1 / truth_sim.scale),
-            "composite_psnr": held["psnr"], "composite_ssim": held["ssim"],
+            "composite_psnr": held["psnr"], "composite_ssim": held["ssim"], **regions,
             "composite_psnr_blend_0.95": fixed["psnr"], **machine()}
 
 
@@ -143,6 +144,22 @@ def run_cost(points: int = 200_000, repeats: int = 3) -> dict:
             "grid_reads_per_sample": 16, **machine()}
 
 
+def composite_by_region(renders: Path, truth: Path) -> dict:
+    """Mean PSNR of the composite's held-out renders inside the product's mask and outside it."""
+    import imageio.v3 as iio
+
+    from vitrina.evaluate import psnr
+
+    scene = load(truth)
+    names = scene.frame_names()
+    inside, outside = [], []
+    for i in scene.splits["train"][::5]:
+        image, gt, mask = iio.imread(renders / f"{names[i]}.png")[..., :3] / 255.0, scene.load_image(i), scene.load_mask(i)
+        inside.append(psnr(image, gt, mask == PRODUCT))
+        outside.append(psnr(image, gt, mask != PRODUCT))
+    return {"composite_psnr_product": float(np.mean(inside)), "composite_psnr_rest": float(np.mean(outside))}
+
+
 def eval_composition_blend(path: Path, truth: Path, out: Path) -> dict:
     """The same frames with the paper's fixed 0.95 blend instead of density weighting."""
     from vitrina.compose import composition_renderer
@@ -177,7 +194,9 @@ def report() -> None:
         c = rows["compose"]
         console.print(f"compose (synth, {c['budget_min_each']} min per run): markers {c['inliers']}/{c['markers']} inliers, "
                       f"re-projection {c['reprojection_mean_px']:.3f} px mean / {c['reprojection_max_px']:.3f} max; "
-                      f"composite PSNR {c['composite_psnr']:.2f} dB (fixed 0.95 blend: {c['composite_psnr_blend_0.95']:.2f})")
+                      f"composite PSNR {c['composite_psnr']:.2f} dB / SSIM {c['composite_ssim']:.3f} (product "
+                      f"{c.get('composite_psnr_product', float('nan')):.2f}, rest {c.get('composite_psnr_rest', float('nan')):.2f}; "
+                      f"fixed 0.95 blend: {c['composite_psnr_blend_0.95']:.2f})")
     if "cost" in rows:
         c = rows["cost"]
         console.print(f"Δ per sample: MLP {c['ns_per_sample_mlp']:.0f} ns ({c['mlp_macs_per_sample']:,} multiply-adds), "

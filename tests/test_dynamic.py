@@ -227,3 +227,40 @@ def test_displace_matches_forward_and_differentiates_only_rows_with_a_gradient(k
     torch.testing.assert_close(d_fast, d_ref, atol=1e-6, rtol=1e-6)
     for a, b in zip(g_fast, g_ref):
         torch.testing.assert_close(a, b, atol=1e-5 * float(b.abs().max()), rtol=1e-5)
+
+
+def test_matte_isolates_the_product_and_its_alpha_loss_makes_it_opaque(clip):
+    """--matte: the product alone on a colour far from its own, and the label maps as its alpha."""
+    from dataclasses import replace
+
+    from vitrina.render.deformed import render_image_deformed
+    from vitrina.train.dynamic import (DynamicTrainConfig, DynamicTrainer, dynamic_labels, matte_colour_for,
+                                       matte_scene)
+
+    scene, train, test = clip
+    labels = dynamic_labels(scene, None)
+    colour = matte_colour_for(scene, labels, train)
+    product = np.concatenate([scene.load_image(int(i))[np.isin(scene.load_mask(int(i)), labels)] for i in train])
+    assert np.percentile(np.linalg.norm(product - colour, axis=-1), 2) > 0.3  # no product pixel blends into it
+    matted = matte_scene(scene, labels, colour, "clip")
+    i = int(train[0])
+    inside = np.isin(scene.load_mask(i), labels)
+    assert np.array_equal(matted.load_image(i)[inside], scene.load_image(i)[inside])
+    assert np.all(matted.load_image(i)[~inside] == colour) and matted.points is None
+    assert np.array_equal(matted.background, colour)
+
+    translucency = {}  # mean 1 - opacity on the product's pixels of the held-out frames
+    for weight in (0.0, 0.5):
+        config = DynamicTrainConfig(**TINY, occupancy_warmup=30, occupancy_every=30, occupancy_times=4,
+                                    deformation=DeformationFieldConfig(hidden=32, position_frequencies=4, time_frequencies=3),
+                                    matte=True, matte_colour=tuple(colour), matte_alpha=weight, background="constant")
+        trainer = DynamicTrainer(matted, config, train, log=lambda r: None)
+        trainer.fit()
+        translucency[weight] = np.mean([1 - render_image_deformed(
+            trainer.dynamic_field, matted.cameras, int(k), float(matted.times[k]), trainer.sample_step, trainer.occupancy,
+            trainer.background)["opacity"][np.isin(matted.load_mask(int(k)), labels)].mean() for k in test])
+    assert translucency[0.5] < 0.9 * translucency[0.0], translucency  # measured 0.43 vs 0.52
+
+    bare = replace(scene, masks=None, mask_classes={})
+    with pytest.raises(VitrinaError, match="--matte needs label maps"):
+        matte_scene(bare, labels, colour, "clip")

@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="--dynamic: the box the product moves in, scene units (default: from the label maps)")
     train.add_argument("--deform-everywhere", action="store_true",
                        help="--dynamic: deformation over the whole scene box (the ablation of the local region)")
+    train.add_argument("--matte", action="store_true",
+                       help="--dynamic: train on the product alone (the rest of each frame, by its label maps, "
+                            "becomes one constant colour): for a product that vitrina compose places in another scene")
     train.add_argument("--no-time-loss", action="store_true", help="--dynamic: without L_time (ablation)")
     train.add_argument("--image-scale", type=float, default=1.0,
                        help="--dynamic: resize images on load, e.g. 0.5 for D-NeRF's 800 px (default 1)")
@@ -173,7 +176,7 @@ def _train_dynamic(args) -> int:
                                 field=GridFieldConfig(sh_degree=args.sh_degree), region=region,
                                 region_box=_parse_box(args.dynamic_box, "--dynamic-box") if args.dynamic_box else None,
                                 time_weight=0.0 if args.no_time_loss else DynamicTrainConfig.time_weight,
-                                image_scale=args.image_scale)
+                                image_scale=args.image_scale, matte=args.matte)
     summary = train_dynamic_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
                                 args.overwrite, args.checkpoint_every, log=_progress_line)
     print(json.dumps({"run": str(args.out)} | summary))

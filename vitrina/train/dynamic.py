@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +76,19 @@ class DynamicTrainConfig(TrainConfig):
     occupancy_every: int = 50
     dynamic_labels: tuple | None = None  # label values that move (None: "product" if named, else all but 0)
     image_scale: float = 1.0  # resize the images (and intrinsics) on load, e.g. 0.5 for D-NeRF's 800 px
+    # train on the product alone: pixels outside its labels become one constant colour (the background),
+    # chosen far from the product's own colours unless given. For a product that vitrina compose places
+    # in another scene: only the product is wanted, and the rest of its clip (its room, its stand) is
+    # otherwise explained by fog in the box. Synth composition's clip, the watch's held-out frames:
+    # 16.96 dB after 20 minutes without (the box 99.7 % occupied, 0.39 s a step); with, 5 minutes: 24.79
+    # (on the matted frames; 0.12 s a step)
+    matte: bool = False
+    matte_colour: tuple | None = None
+    # with the matte, the label maps are the product's alpha too: + matte_alpha x the mean squared error
+    # of each ray's opacity against its pixel's (1 on the product, 0 elsewhere). Without it the product
+    # comes out translucent, its colours tinted to cancel the matte behind (a white dial on magenta turns
+    # green), which shows as soon as another scene is behind it
+    matte_alpha: float = 0.5
 
 
 def config_from_dict(d: dict) -> DynamicTrainConfig:
@@ -86,7 +99,7 @@ def config_from_dict(d: dict) -> DynamicTrainConfig:
     d = dict(d)
     d["field"] = GridFieldConfig(**d.get("field", {}))
     d["deformation"] = DeformationFieldConfig(**d.get("deformation", {}))
-    for key in ("resolution_schedule", "region_box", "dynamic_labels"):
+    for key in ("resolution_schedule", "region_box", "dynamic_labels", "matte_colour"):
         if d.get(key) is not None:
             d[key] = tuple(tuple(x) if isinstance(x, list) else x for x in d[key])
     return DynamicTrainConfig(**d)
@@ -169,6 +182,11 @@ class DynamicTrainer(Trainer):
         self.ray_times = torch.repeat_interleave(times, counts)  # (N,) the time of every bank ray
         unique = np.unique(scene.times[self.train_frames])
         self.frame_dt = float(np.median(np.diff(unique))) if len(unique) > 1 else 0.0  # "t + 1" of eq. 3
+        self.ray_alpha = None  # (N,) the matte's alpha of every bank ray (1: the product)
+        if config.matte and config.matte_alpha > 0:
+            labels = dynamic_labels(scene, config.dynamic_labels)
+            self.ray_alpha = torch.cat([torch.from_numpy(np.isin(scene.load_mask(int(i)), labels).reshape(-1))
+                                        for i in self.train_frames]).float()
         if self.region.mask.resolution > 1 and not self.initialised_from_points:
             # a region from the label maps holds everything labelled; with no points to say where the
             # rest is, start with the region alone occupied (D-NeRF: 5x fewer samples than the whole box)
@@ -240,6 +258,8 @@ class DynamicTrainer(Trainer):
                                    self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
         loss = F.mse_loss(out["rgb"], target)
         total = loss + gamma * self._opacity_entropy(out["opacity"])
+        if self.ray_alpha is not None:
+            total = total + cfg.matte_alpha * F.mse_loss(out["opacity"], self.ray_alpha[idx])
         l_time = 0.0
         if cfg.time_weight > 0 and self.frame_dt > 0:
             pts = self.region_points(cfg.time_points)
@@ -351,11 +371,43 @@ def dynamic_renderer(run: Path):
                                                           background, extra.get("early_stop", 1e-3))["rgb"]
 
 
-def load_dynamic_scene(data: Path, image_scale: float) -> Scene:
+MATTE_CANDIDATES = np.array([[0, 0, 0], [1, 1, 1], [1, 0, 1], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 1, 1], [1, 1, 0]],
+                            np.float32)  # black, white and the six primaries / secondaries
+
+
+def matte_colour_for(scene: Scene, labels, frames) -> np.ndarray:
+    """The candidate colour farthest from the product's pixels (by the 2nd percentile of the distance):
+    a matte the product's own colours do not blend into (a white dial on white would vanish)."""
+    rng = np.random.default_rng(0)
+    pixels = np.concatenate([scene.load_image(int(i))[np.isin(scene.load_mask(int(i)), labels)] for i in frames])
+    pixels = pixels[rng.choice(len(pixels), min(len(pixels), 20_000), replace=False)] if len(pixels) else pixels
+    if not len(pixels):
+        return MATTE_CANDIDATES[2].copy()
+    distance = np.linalg.norm(pixels[:, None] - MATTE_CANDIDATES[None], axis=-1)  # (P, K)
+    return MATTE_CANDIDATES[int(np.argmax(np.percentile(distance, 2, axis=0)))].copy()
+
+
+def matte_scene(scene: Scene, labels, colour, data) -> Scene:
+    """The clip with every pixel outside ``labels`` set to ``colour (3,)``, which is also its background;
+    no sparse points (they are the room's and the stand's, which the matte removes)."""
+    masks = [scene.load_mask(i) for i in range(len(scene))] if scene.has_masks else [None]
+    if any(m is None for m in masks):
+        raise VitrinaError(f"{data}: --matte needs label maps on every frame to tell the product from the rest; "
+                           f"segment the clip first (vitrina segment)")
+    colour = np.asarray(colour, np.float32)
+    images = np.stack([np.where(np.isin(m, labels)[..., None], scene.load_image(i), colour) for i, m in enumerate(masks)])
+    return Scene(cameras=scene.cameras, image_paths=scene.image_paths, images=images, masks=np.stack(masks),
+                 mask_classes=dict(scene.mask_classes), times=scene.times, points=None, point_colors=None,
+                 splits=dict(scene.splits), scene_box=scene.scene_box.copy(), background=colour, format=scene.format,
+                 root=scene.root, metadata=dict(scene.metadata))
+
+
+def load_dynamic_scene(data: Path, image_scale: float, matte_colour=None, labels=None) -> Scene:
+    """The clip at ``data``, resized; matted onto ``matte_colour`` (see :func:`matte_scene`) when given."""
     scene = resize_scene(load(data), image_scale)
     if scene.times is None:
         raise VitrinaError(f"{data} has no per-frame times; a dynamic run needs a D-NeRF style clip")
-    return scene
+    return scene if matte_colour is None else matte_scene(scene, dynamic_labels(scene, labels), matte_colour, data)
 
 
 def train_dynamic_run(data: Path, out: Path, config: DynamicTrainConfig, train_views: str | None = None,
@@ -375,6 +427,14 @@ def train_dynamic_run(data: Path, out: Path, config: DynamicTrainConfig, train_v
         shutil.rmtree(out)
     scene = load_dynamic_scene(data, config.image_scale)
     train, holdout = choose_views(scene, train_views, holdout_views)
+    if config.matte:
+        labels = dynamic_labels(scene, config.dynamic_labels)
+        if config.matte_colour is None:
+            colour = matte_colour_for(scene, labels, train) if scene.has_masks else MATTE_CANDIDATES[2]
+            config = replace(config, matte_colour=tuple(float(c) for c in colour))
+        config = replace(config, background="constant")
+        scene = matte_scene(scene, labels, config.matte_colour, data)
+        log(f"matted onto {list(config.matte_colour)}: the product alone, on a constant background")
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if not resume:
         _write_json(out / "config.json", {
@@ -412,7 +472,9 @@ def eval_dynamic_run(run: Path, data: Path | None, split: str, every: int, out: 
     """``vitrina eval`` of a dynamic run: every ``every``-th frame of ``split``, each at its own camera and time."""
     run = Path(run)
     saved = json.loads((run / "config.json").read_text())
-    scene = load_dynamic_scene(Path(data or saved["data"]), saved["train"].get("image_scale", 1.0))
+    train = saved["train"]
+    scene = load_dynamic_scene(Path(data or saved["data"]), train.get("image_scale", 1.0),
+                               train.get("matte_colour") if train.get("matte") else None, train.get("dynamic_labels"))
     if split not in scene.splits:
         raise VitrinaError(f"no split '{split}' in {data or saved['data']}; it has: {', '.join(scene.splits)}")
     render = dynamic_renderer(run)
