@@ -112,3 +112,36 @@ def test_compose_cli_refuses_bad_markers_in_one_line(composition, tmp_path, caps
     code = main(["compose", str(tmp / "watch"), str(tmp / "room"), "--markers", str(tmp_path / "three.json"),
                  "-o", str(tmp_path / "c")])
     assert code == 1 and "not a static run" in capsys.readouterr().err
+
+
+def test_baked_composition_places_the_product_by_the_similarity(composition, tmp_path):
+    """vitrina bake COMPOSITION: the static run + the product as a dynamic object whose transform is the
+    similarity; the player's render matches the joint field render at a camera and time of the clip."""
+    from vitrina.asset import read_asset
+    from vitrina.bake import BakeConfig
+    from vitrina.bake.dynamic import bake_composition
+    from vitrina.compose.composition import load_composition
+    from vitrina.datasets import load
+    from vitrina.render.joint import render_image_joint
+    from vitrina.evaluate import psnr
+    from vitrina.player import RenderConfig
+    from vitrina.player.dynamic import AnimatedScene
+
+    tmp, inputs = composition
+    compose_runs(tmp / "room", tmp / "watch", inputs.markers, tmp / "composition_bake")
+    config = BakeConfig(resolution=64, samples=2, levels=1, check_views=2, check_size=16, prune_k=None, prune_psnr=None,
+                        adaptive_samples=2)
+    report = bake_composition(tmp / "composition_bake", tmp_path / "scene.vitrina", config, keyframes=8, log=lambda m: None)
+    asset = read_asset(tmp_path / "scene.vitrina")
+    assert report["dynamic"]["keyframes"] == 8 and len(asset.dynamic) == 1
+    m = np.reshape(asset.dynamic[0].transform, (4, 4))
+    assert abs(np.cbrt(np.linalg.det(m[:3, :3])) * inputs.similarity.scale - 1) < 1e-6  # the inverse of the capture's
+    truth = load(inputs.truth)
+    frame = 5
+    # the asset has the room run's constant background, not its environment map: so does the field render
+    objects, _, step, early_stop, _ = load_composition(tmp / "composition_bake")
+    field_render = render_image_joint(objects, truth.cameras, frame, float(truth.times[frame]), step,
+                                      torch.tensor(asset.background, dtype=torch.float32), early_stop)["rgb"]
+    played = AnimatedScene(asset).render(truth.cameras, frame, RenderConfig(step_ratio=0.5, early_stop=1e-3, lod=False),
+                                         clip=float(truth.times[frame]))["rgb"]
+    assert psnr(played, field_render) > 30.0  # measured 43.0 dB; 16.4 with the transform left at identity

@@ -229,8 +229,10 @@ def cmd_compose(args) -> int:
 def _bake_render_parsers(verbs) -> None:
     bake = verbs.choices["bake"]
     bake.epilog = ("examples:\n  vitrina bake run/ -o scene.vitrina --preset pico4\n"
-                   "  vitrina bake run/ -o scene.vitrina --preset pc --prune-sigma 5 --json")
-    bake.add_argument("run", type=Path, help="a run folder (its checkpoints/field.pt) or a field .pt file")
+                   "  vitrina bake run/ -o scene.vitrina --preset pc --prune-sigma 5 --json\n"
+                   "  vitrina bake composition/ -o scene.vitrina   # the scene with its moving product")
+    bake.add_argument("run", type=Path, help="a run folder (its checkpoints/field.pt), a field .pt file, a dynamic run "
+                                             "or a composition (vitrina compose)")
     bake.add_argument("-o", "--out", type=Path, required=True, help="the .vitrina asset to write")
     bake.add_argument("--preset", default="pico4", choices=["pc", "pico4", "quest2"],
                       help="pc: 512^3, Ns=16; pico4: 384^3, Ns=8; quest2: 256^3, Ns=4, RGB 4-5-4 (default: pico4)")
@@ -350,10 +352,13 @@ def cmd_bake(args) -> int:
                     prune_psnr=None if args.prune_psnr == 0 else args.prune_psnr)
     if args.no_prune:
         config.prune_k = None
-    from vitrina.bake.dynamic import bake_dynamic_run
+    from vitrina.bake.dynamic import bake_composition, bake_dynamic_run
+    from vitrina.compose import is_composition
     from vitrina.train.dynamic import is_dynamic_run
 
-    bake_any = bake_dynamic_run if is_dynamic_run(args.run) else bake_run  # a dynamic run: static part + product
+    # a dynamic run: its static part + the product; a composition: the static run + the placed product
+    bake_any = (bake_composition if is_composition(args.run) else bake_dynamic_run if is_dynamic_run(args.run)
+                else bake_run)
     report = bake_any(args.run, args.out, config, log=lambda msg: print(msg, file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(report, indent=2))

@@ -13,8 +13,8 @@ when their module is present. Any failure becomes one :class:`StageError` line n
 the full trace goes to ``OUT/pipeline.log``.
 
 Output folder: ``photos/`` (demo), ``scene/``, ``run/``, ``asset.vitrina`` (the chosen preset),
-``presets/<name>.vitrina``, ``clip/`` + ``dynamic_run/`` + ``composition/`` (demo, when the
-dynamic parts exist), ``report.html``, ``report.json``, ``report/``, ``pipeline.json``, ``pipeline.log``.
+``presets/<name>.vitrina``, ``clip/`` + ``dynamic_run/`` + ``composition/`` + ``composition.vitrina``
+(demo, when the dynamic parts exist: the scene with the turning product, baked), ``report.html``, ``report.json``, ``report/``, ``pipeline.json``, ``pipeline.log``.
 """
 from __future__ import annotations
 
@@ -301,7 +301,7 @@ def _dynamic_stages(config: DemoConfig) -> list[Stage]:
     def dynamic(chain: Chain) -> dict:
         from vitrina.train.dynamic import DynamicTrainConfig, train_dynamic_run
 
-        cfg = DynamicTrainConfig(budget_minutes=config.dynamic_budget_minutes)
+        cfg = DynamicTrainConfig(budget_minutes=config.dynamic_budget_minutes, matte=True)  # only its product is composed
         return train_dynamic_run(chain.out / "clip", chain.out / "dynamic_run", cfg, overwrite=True,
                                  log=chain.log.message)
 
@@ -313,12 +313,17 @@ def _dynamic_stages(config: DemoConfig) -> list[Stage]:
         path.write_text(json.dumps(markers))
         report = compose_runs(chain.run_dir, chain.out / "dynamic_run", path, chain.out / "composition",
                               overwrite=True)
+        from vitrina.bake.dynamic import bake_composition
+
+        chain.log.message(f"baking the composition ({chain.config.preset})")
+        baked = bake_composition(chain.out / "composition", chain.out / "composition.vitrina",
+                                 _bake_config(chain, chain.config.preset), log=chain.log.message)
         return {"composition": str(chain.out / "composition"), "alignment": report["alignment"],
-                "waiting": ["the dynamic product in the asset and the viewer: bake of compositions (issue 8)"]}
+                "asset": str(chain.out / "composition.vitrina"), "bytes": baked["bytes"]}
 
     return [Stage("clip", clip, lambda c: [c.out / "clip" / "transforms.json"]),
             Stage("dynamic", dynamic, lambda c: [c.out / "dynamic_run" / "summary.json"]),
-            Stage("compose", compose, lambda c: [c.out / "composition"])]
+            Stage("compose", compose, lambda c: [c.out / "composition", c.out / "composition.vitrina"])]
 
 
 def _demo_markers(chain: Chain, synth: SynthConfig) -> dict:

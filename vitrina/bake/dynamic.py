@@ -7,6 +7,7 @@ displacement grid lookup two trilinear reads (16 values) and a lerp (bench/dynam
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -77,12 +78,12 @@ def quantize_displacement(grids: np.ndarray) -> tuple[np.ndarray, tuple, tuple]:
 
 
 @torch.no_grad()
-def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, background=(1.0, 1.0, 1.0),
-                 keyframes: int = 16, deformation_dims: int = 32, time_range=(0.0, 1.0), log=print):
-    """``(asset with the static part, the dynamic object in it, report)`` for a run's deformed field."""
+def bake_dynamic_object(dynamic: DeformedField, config: BakeConfig, background=(1.0, 1.0, 1.0), keyframes: int = 16,
+                        deformation_dims: int = 32, time_range=(0.0, 1.0), transform=None,
+                        log=print) -> tuple[DynamicObject, dict]:
+    """``(the dynamic object, its report)``: the canonical field over the positions the region maps to,
+    Δ as ``keyframes`` displacement grids; ``transform`` (object -> world 4x4, a similarity) places it."""
     start = time.perf_counter()
-    log("  static part (outside the dynamic region)")
-    result = bake(_StaticPart(dynamic), config, occupancy, background=background, log=log)
     grids, lo, hi = displacement_grids(dynamic, keyframes, deformation_dims)
     canonical_box = torch.stack([torch.maximum(torch.as_tensor(lo), dynamic.canonical.box[0]),
                                  torch.minimum(torch.as_tensor(hi), dynamic.canonical.box[1])]).float()
@@ -91,21 +92,29 @@ def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, bac
     q, qmin, qmax = quantize_displacement(grids)
     gain = None
     if dynamic.appearance is not None:
-        with torch.no_grad():
-            gain = dynamic.appearance(torch.linspace(0, 1, keyframes)).numpy().astype(np.float32)
+        gain = dynamic.appearance(torch.linspace(0, 1, keyframes)).numpy().astype(np.float32)
     region = dynamic.region
     box = dynamic.deformation.box.numpy().astype(np.float64)
     deformation = Deformation(tuple(map(tuple, box)), q, qmin, qmax, tuple(map(tuple, region.box.numpy().astype(np.float64))),
                               region.mask.occupied.numpy().astype(np.uint8), gain)
-    level_box = canonical.asset.box
-    obj = DynamicObject(canonical.asset.static.levels, canonical.asset.static.lod_bands, level_box, deformation,
+    obj = DynamicObject(canonical.asset.static.levels, canonical.asset.static.lod_bands, canonical.asset.box, deformation,
                         tuple(float(v) for v in time_range), 1.0 / (time_range[1] - time_range[0]))
+    if transform is not None:
+        obj.transform = tuple(float(v) for v in np.asarray(transform, np.float64).reshape(16))
+    return obj, {"keyframes": keyframes, "deformation_dims": deformation_dims, "displacement_range": [qmin, qmax],
+                 "canonical": canonical.report, "deformation_bytes": int(q.nbytes + deformation.region.nbytes),
+                 "seconds": round(time.perf_counter() - start, 2)}
+
+
+@torch.no_grad()
+def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, background=(1.0, 1.0, 1.0),
+                 keyframes: int = 16, deformation_dims: int = 32, time_range=(0.0, 1.0), log=print):
+    """``(asset with the static part, the dynamic object in it, report)`` for a run's deformed field."""
+    log("  static part (outside the dynamic region)")
+    result = bake(_StaticPart(dynamic), config, occupancy, background=background, log=log)
+    obj, report_dynamic = bake_dynamic_object(dynamic, config, background, keyframes, deformation_dims, time_range, log=log)
     result.asset.dynamic = [obj]
-    report = dict(result.report)
-    report["dynamic"] = {"keyframes": keyframes, "deformation_dims": deformation_dims,
-                         "displacement_range": [qmin, qmax], "canonical": canonical.report,
-                         "deformation_bytes": int(q.nbytes + deformation.region.nbytes),
-                         "seconds": round(time.perf_counter() - start, 2)}
+    report = dict(result.report) | {"dynamic": report_dynamic}
     result.asset.bake = report
     return result.asset, report
 
@@ -119,5 +128,34 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 
     asset, report = bake_dynamic(placed.field, config, placed.occupancy, background, keyframes, log=log)
     write_asset(out, asset)
     report = dict(report)
+    report.update(path=str(out), bytes=Path(out).stat().st_size)
+    return report
+
+
+def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int = 16, log=print) -> dict:
+    """A composition (``vitrina compose``): the static run's field as the static object and the dynamic
+    run's product as a dynamic object placed by the composition's similarity."""
+    from vitrina.asset import write_asset
+    from vitrina.compose.composition import SPEC, load_composition
+    from vitrina.train.checkpoint import load_field
+
+    objects, _, _, _, blend = load_composition(path)
+    static, dynamic = objects
+    if blend is not None:
+        log(f"  note: the asset composites densities additively; the composition's fixed blend {blend} is not baked")
+    _, _, extra = load_field(Path(json.loads((Path(path) / SPEC).read_text())["static_run"]))
+    background = tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
+    if extra.get("envmap") is not None:
+        log("  note: the static run's environment map is not baked; the asset shows its constant background colour")
+    log("  static scene")
+    result = bake(static.field, config, static.occupancy, background=background, log=log)
+    transform = np.eye(4)
+    transform[:3, :3] = dynamic.scale * dynamic.rotation.numpy().astype(np.float64)
+    transform[:3, 3] = dynamic.translation.numpy()
+    obj, report_dynamic = bake_dynamic_object(dynamic.field, config, background, keyframes, transform=transform, log=log)
+    result.asset.dynamic = [obj]
+    report = dict(result.report) | {"dynamic": report_dynamic}
+    result.asset.bake = report
+    write_asset(out, result.asset)
     report.update(path=str(out), bytes=Path(out).stat().st_size)
     return report
