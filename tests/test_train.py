@@ -85,7 +85,10 @@ def test_loss_phases_and_learning_rate_schedule(small_scene):
     assert trainer.learning_rate(0.0) == pytest.approx(0.1)
     assert trainer.learning_rate(0.34) == pytest.approx(0.1 * 0.9)  # 3 decays over the budget
     assert trainer.learning_rate(0.5) == pytest.approx(0.1 * 0.9)
-    assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 2)
+    assert trainer.learning_rate(0.7) == pytest.approx(0.1 * 0.9 ** 2)
+    # the anneal: over the last 20 % of the budget, exponentially down to a tenth
+    assert trainer.learning_rate(0.9) == pytest.approx(0.1 * 0.9 ** 2 * 0.1 ** 0.5)
+    assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 2 * 0.1 ** 0.995)
     trainer._train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
     assert lrs[id(trainer.field.density)] == pytest.approx(1.0 * 0.9)  # density moves 10x faster

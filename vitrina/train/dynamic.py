@@ -51,6 +51,10 @@ class DynamicTrainConfig(TrainConfig):
     # lr: deformation 26.70 / 0.946 vs 25.81 / 0.941, collision 26.34 / 0.959 vs 25.60 / 0.962
     density_lr: float | None = 1.0
     opacity_entropy: float = 0.0  # the static default (0.1) is not measured on dynamic scenes
+    # nor are the static defaults' lighter TV and final anneal: the dynamic figures were measured with these
+    tv_density: float = 6e-4
+    tv_colour: float = 6e-3
+    anneal: float = 0.0
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
     # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M. Growing sooner
     # ((0.1, 72), (0.25, 104)) measured worse: collision 24.21 vs 24.57 dB at 1200 steps, lr 0.1

@@ -62,6 +62,12 @@ class TrainConfig:
     # evenly spaced points of it. 3 by measurement: at 5000 steps 25.06 dB with 3, 24.91 with 22
     lr_decay: float = 0.9
     lr_decays: int = 3
+    # and over the last `anneal` fraction of the budget the rate falls exponentially to `anneal_to` x
+    # itself: Adam's steps are ~lr per value whatever the gradient, so a high final rate leaves noise.
+    # lego-20, 5000 steps (as for tv_* below): 25.06 dB without, 25.28 with 0.2; with TV 2e-4 / 2e-3,
+    # 0.2: 26.12, 0.3: 26.09
+    anneal: float = 0.2
+    anneal_to: float = 0.1
     density_lr: float | None = 1.0  # None: lr
     # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
     phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
@@ -72,9 +78,12 @@ class TrainConfig:
     # for the weights. A background weighted 0.1 is fitted loosely, and what explains it badly floats in
     # front of the product in new views.
     semantic_weights: tuple | None = None
-    # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step
-    tv_density: float = 6e-4
-    tv_colour: float = 6e-3
+    # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step.
+    # lego-20, 5000 steps, 4 test views, one thread, with anneal 0.2: 26.12 dB at 2e-4 / 2e-3, 26.35 at
+    # 6e-5 / 6e-4, 26.12 at 2e-5 / 2e-4 (train views 28.4, 29.4, 29.7: less smoothing fits them better,
+    # and below 6e-5 it stops helping the held-out ones); without the anneal, 6e-4 / 6e-3: 25.06
+    tv_density: float = 6e-5
+    tv_colour: float = 6e-4
     tv_voxels: int = 20_000
     # + opacity_entropy * the mean binary entropy of the rays' opacities: a ray should end on a surface
     # or pass through to the background, not in a fog. lego-20, 1500 steps, density lr 1.0: 0 -> 24.05 dB,
@@ -400,6 +409,8 @@ class Trainer:
     def learning_rate(self, progress: float) -> float:
         cfg = self.config
         lr = cfg.lr * cfg.lr_decay ** math.floor(progress * cfg.lr_decays)
+        if cfg.anneal > 0 and progress > 1.0 - cfg.anneal:
+            lr *= cfg.anneal_to ** ((progress - (1.0 - cfg.anneal)) / cfg.anneal)
         return lr * 0.1 if self.tail_end is not None else lr
 
     def loss_weights(self, progress: float) -> tuple[float, float, float]:
