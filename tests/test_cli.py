@@ -69,3 +69,12 @@ def test_prior_switches_map_to_the_training_config():
                                        "semantic_weights": None}
     assert _prior_switches("init, semantic") == {"init_from_points": True, "geometry_prior": False,
                                                  "depth_prior": False, "semantic_weights": (0.1, 0.2, 0.7)}
+
+
+def test_train_refuses_dynamic_only_flags_without_dynamic(tmp_path, capsys):
+    from vitrina.cli import main
+
+    code = main(["train", str(tmp_path), "-o", str(tmp_path / "run"), "--matte", "--no-time-loss"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and "--matte, --no-time-loss: only with --dynamic" in err and "\n" not in err
+    assert not (tmp_path / "run").exists()

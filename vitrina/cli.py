@@ -130,6 +130,12 @@ def _progress_line(record: dict | str) -> None:
 def cmd_train(args) -> int:
     if args.dynamic:
         return _train_dynamic(args)
+    only_dynamic = [flag for flag, given in (("--matte", args.matte), ("--dynamic-box", args.dynamic_box),
+                                             ("--deform-everywhere", args.deform_everywhere),
+                                             ("--no-time-loss", args.no_time_loss),
+                                             ("--image-scale", args.image_scale != 1.0)) if given]
+    if only_dynamic:
+        raise VitrinaError(f"{', '.join(only_dynamic)}: only with --dynamic (a clip with per-frame times)")
     from vitrina.fields.grid import GridFieldConfig
     from vitrina.train import TrainConfig
     from vitrina.train.run import train_run
