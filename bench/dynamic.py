@@ -148,8 +148,6 @@ def composite_by_region(renders: Path, truth: Path) -> dict:
     """Mean PSNR of the composite's held-out renders inside the product's mask and outside it."""
     import imageio.v3 as iio
 
-    from vitrina.evaluate import psnr
-
     scene = load(truth)
     names = scene.frame_names()
     inside, outside = [], []

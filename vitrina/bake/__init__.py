@@ -11,9 +11,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
 
-from vitrina.bake.bake import BakeResult, bake, psnr, render_field
+from vitrina.bake.bake import BakeResult, asset_background, bake, psnr, render_field
 from vitrina.bake.config import PRESETS, BakeConfig, LodConfig, preset
 
 __all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "bake", "bake_run", "preset", "psnr", "render_field"]
@@ -26,11 +25,8 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     from vitrina.train.checkpoint import load_field
 
     field, occupancy, extra = load_field(run)
-    background = tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
-    if extra.get("envmap") is not None:
-        log("  note: the run's environment map is not baked; the asset shows its constant background colour")
     start = time.perf_counter()
-    result = bake(field, config, occupancy, background=background, log=log)
+    result = bake(field, config, occupancy, background=asset_background(extra, log), log=log)
     write_asset(out, result.asset)
     report = dict(result.report)
     report.update(path=str(out), bytes=Path(out).stat().st_size, seconds=round(time.perf_counter() - start, 2))

@@ -7,7 +7,6 @@ displacement grid lookup two trilinear reads (16 values) and a lerp (bench/dynam
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import numpy as np
 import torch
 
 from vitrina.asset import Deformation, DynamicObject
-from vitrina.bake.bake import bake
+from vitrina.bake.bake import asset_background, bake
 from vitrina.bake.config import BakeConfig
 from vitrina.fields.deformation import DeformedField
 from vitrina.fields.grid import GridField
@@ -124,8 +123,7 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 
     from vitrina.train.dynamic import load_dynamic
 
     placed, extra = load_dynamic(run)
-    background = tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
-    asset, report = bake_dynamic(placed.field, config, placed.occupancy, background, keyframes, log=log)
+    asset, report = bake_dynamic(placed.field, config, placed.occupancy, asset_background(extra, log), keyframes, log=log)
     write_asset(out, asset)
     report = dict(report)
     report.update(path=str(out), bytes=Path(out).stat().st_size)
@@ -136,17 +134,12 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int =
     """A composition (``vitrina compose``): the static run's field as the static object and the dynamic
     run's product as a dynamic object placed by the composition's similarity."""
     from vitrina.asset import write_asset
-    from vitrina.compose.composition import SPEC, load_composition
-    from vitrina.train.checkpoint import load_field
+    from vitrina.compose.composition import load_composition
 
-    objects, _, _, _, blend = load_composition(path)
-    static, dynamic = objects
+    (static, dynamic), extra, _, _, blend = load_composition(path)
     if blend is not None:
         log(f"  note: the asset composites densities additively; the composition's fixed blend {blend} is not baked")
-    _, _, extra = load_field(Path(json.loads((Path(path) / SPEC).read_text())["static_run"]))
-    background = tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
-    if extra.get("envmap") is not None:
-        log("  note: the static run's environment map is not baked; the asset shows its constant background colour")
+    background = asset_background(extra, log)
     log("  static scene")
     result = bake(static.field, config, static.occupancy, background=background, log=log)
     transform = np.eye(4)

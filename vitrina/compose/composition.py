@@ -130,8 +130,9 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
     return report
 
 
-def load_composition(path: Path) -> tuple[list[PlacedField], object, float, float, float | None]:
-    """``(placed fields [static, dynamic], background, ray step, early stop, blend)`` of a composition."""
+def load_composition(path: Path) -> tuple[list[PlacedField], dict, float, float, float | None]:
+    """``(placed fields [static, dynamic], the static run's checkpoint extra (its background: see
+    :func:`~vitrina.train.dynamic.background_of`), ray step, early stop, blend)`` of a composition."""
     path = Path(path)
     try:
         spec = json.loads((path / SPEC).read_text())
@@ -147,12 +148,13 @@ def load_composition(path: Path) -> tuple[list[PlacedField], object, float, floa
     step_ratio = extra.get("step_ratio", 0.5)
     # the finer of the two grids, in world units, sets the step
     step = step_ratio * min(field.voxel_size, sim.scale * dynamic.field.canonical.voxel_size)
-    return [PlacedField(field, occupancy), dynamic], background_of(extra), step, extra.get("early_stop", 1e-3), spec["blend"]
+    return [PlacedField(field, occupancy), dynamic], extra, step, extra.get("early_stop", 1e-3), spec["blend"]
 
 
 def composition_renderer(path: Path, blend: float | None = None):
     """``(cameras, i, time) -> rgb (H, W, 3)``; ``blend`` overrides the composition's own."""
-    objects, background, step, early_stop, own_blend = load_composition(path)
+    objects, extra, step, early_stop, own_blend = load_composition(path)
+    background = background_of(extra)
     blend = own_blend if blend is None else blend
     return lambda cameras, i, time: render_image_joint(objects, cameras, i, time, step, background, early_stop,
                                                        blend)["rgb"]

@@ -380,8 +380,8 @@ MATTE_CANDIDATES = np.array([[0, 0, 0], [1, 1, 1], [1, 0, 1], [0, 1, 0], [0, 0, 
 
 
 def matte_colour_for(scene: Scene, labels, frames) -> np.ndarray:
-    """The candidate colour farthest from the product's pixels (by the 2nd percentile of the distance):
-    a matte the product's own colours do not blend into (a white dial on white would vanish)."""
+    """The candidate colour farthest from the product's pixels in ``frames`` (by the 2nd percentile of
+    the distance): a matte the product's own colours do not blend into (a white dial on white would vanish)."""
     rng = np.random.default_rng(0)
     pixels = np.concatenate([scene.load_image(int(i))[np.isin(scene.load_mask(int(i)), labels)] for i in frames])
     pixels = pixels[rng.choice(len(pixels), min(len(pixels), 20_000), replace=False)] if len(pixels) else pixels
@@ -391,13 +391,16 @@ def matte_colour_for(scene: Scene, labels, frames) -> np.ndarray:
     return MATTE_CANDIDATES[int(np.argmax(np.percentile(distance, 2, axis=0)))].copy()
 
 
-def matte_scene(scene: Scene, labels, colour, data) -> Scene:
-    """The clip with every pixel outside ``labels`` set to ``colour (3,)``, which is also its background;
-    no sparse points (they are the room's and the stand's, which the matte removes)."""
+def matte_scene(scene: Scene, labels, colour, data, frames=None) -> Scene:
+    """The clip with every pixel outside ``labels`` set to ``colour (3,)`` (None: chosen by
+    :func:`matte_colour_for` on ``frames``), which is also its background; no sparse points (they are
+    the room's and the stand's, which the matte removes)."""
     masks = [scene.load_mask(i) for i in range(len(scene))] if scene.has_masks else [None]
     if any(m is None for m in masks):
         raise VitrinaError(f"{data}: --matte needs label maps on every frame to tell the product from the rest; "
                            f"segment the clip first (vitrina segment)")
+    if colour is None:
+        colour = matte_colour_for(scene, labels, range(len(scene)) if frames is None else frames)
     colour = np.asarray(colour, np.float32)
     images = np.stack([np.where(np.isin(m, labels)[..., None], scene.load_image(i), colour) for i, m in enumerate(masks)])
     return Scene(cameras=scene.cameras, image_paths=scene.image_paths, images=images, masks=np.stack(masks),
@@ -432,12 +435,8 @@ def train_dynamic_run(data: Path, out: Path, config: DynamicTrainConfig, train_v
     scene = load_dynamic_scene(data, config.image_scale)
     train, holdout = choose_views(scene, train_views, holdout_views)
     if config.matte:
-        labels = dynamic_labels(scene, config.dynamic_labels)
-        if config.matte_colour is None:
-            colour = matte_colour_for(scene, labels, train) if scene.has_masks else MATTE_CANDIDATES[2]
-            config = replace(config, matte_colour=tuple(float(c) for c in colour))
-        config = replace(config, background="constant")
-        scene = matte_scene(scene, labels, config.matte_colour, data)
+        scene = matte_scene(scene, dynamic_labels(scene, config.dynamic_labels), config.matte_colour, data, train)
+        config = replace(config, matte_colour=tuple(float(c) for c in scene.background), background="constant")
         log(f"matted onto {list(config.matte_colour)}: the product alone, on a constant background")
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if not resume:
