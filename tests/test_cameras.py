@@ -53,3 +53,13 @@ def test_fisheye_is_refused():
 
 def test_focal_from_fov():
     assert focal_from_fov(np.pi / 2, 800) == pytest.approx(400.0)
+
+
+def test_view_spread_tells_a_forward_facing_capture_from_cameras_around_an_object(data_dir):
+    from vitrina.datasets import load
+
+    fern = load(data_dir / "llff_fern").cameras
+    lego = load(data_dir / "blender_lego_400")
+    assert fern.view_spread_degrees() < 15.0  # 9.9 measured
+    assert lego.cameras[lego.splits["train"][0:100:5]].view_spread_degrees() > 60.0  # 92.3
+    assert _camera().view_spread_degrees() == pytest.approx(0.0, abs=1e-4)

@@ -152,3 +152,26 @@ def test_box_around_the_points_lets_the_field_hold_the_room(small_scene):
     bare.points = None
     with pytest.raises(VitrinaError, match="--box points needs"):
         _trainer(bare, box="points")
+
+
+def test_forward_facing_capture_keeps_the_box_off_the_cameras_and_the_entropy_off(data_dir, small_scene):
+    """fern: the scene box x 1.5 (the environment-map default) reaches back to the cameras, where fog in
+    front of one camera explains that view alone; and the opacity entropy, meant for an object whose
+    surroundings are background, keeps empty what a scene filling every ray needs filled."""
+    from vitrina.datasets import load
+
+    fern = load(data_dir / "llff_fern")
+    centres = fern.cameras.centers[fern.splits["train"]]
+
+    def cameras_inside(trainer):
+        lo, hi = trainer.box.numpy()
+        return int(((centres >= lo) & (centres <= hi)).all(-1).sum())
+
+    auto = _trainer(fern, init_from_points=False, resolution_schedule=((0.0, 16),))
+    assert auto.forward_facing and auto.opacity_entropy == 0.0
+    assert cameras_inside(auto) == 0
+    assert cameras_inside(_trainer(fern, init_from_points=False, box_scale=1.5, resolution_schedule=((0.0, 16),))) > 0
+    around = _trainer(small_scene)  # cameras around the product: the entropy stays on
+    assert not around.forward_facing and around.opacity_entropy == 0.1
+    assert _trainer(small_scene, box="points").opacity_entropy == 0.0  # the room: the field holds everything
+    assert _trainer(small_scene, opacity_entropy=0.05).opacity_entropy == 0.05  # set by hand: kept

@@ -73,6 +73,15 @@ class Cameras:
         """Camera centres in world space, (N, 3)."""
         return self.c2w[:, :3, 3]
 
+    def view_spread_degrees(self) -> float:
+        """The largest angle between a camera's viewing axis and the cameras' mean axis, degrees:
+        ~10 for a forward-facing capture (LLFF's fern), 60-90 for cameras around an object."""
+        axes = -self.c2w[:, :3, 2]  # OpenGL cameras look down -z
+        axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+        mean = axes.mean(0)
+        mean = mean / max(np.linalg.norm(mean), 1e-12)
+        return float(np.degrees(np.arccos(np.clip(axes @ mean, -1.0, 1.0))).max())
+
     @property
     def is_distorted(self) -> np.ndarray:
         return np.any(self.distortion != 0, axis=1)

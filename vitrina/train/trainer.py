@@ -40,7 +40,10 @@ from vitrina.render.views import render_image
 from vitrina.train.rays import build_ray_bank
 
 
-SEMANTIC_WEIGHTS = (0.1, 0.2, 0.7)  # the paper's L_app weights: background, stand, product
+SEMANTIC_WEIGHTS = (0.1, 0.2, 0.7)
+# a capture whose viewing axes all lie within this angle of their mean is forward-facing (LLFF's fern:
+# 10 degrees; lego-20: 92, DTU-20: 60, the synth composition's room: 75)
+FORWARD_FACING_DEGREES = 30.0  # the paper's L_app weights: background, stand, product
 
 
 @dataclass
@@ -87,8 +90,13 @@ class TrainConfig:
     tv_voxels: int = 20_000
     # + opacity_entropy * the mean binary entropy of the rays' opacities: a ray should end on a surface
     # or pass through to the background, not in a fog. lego-20, 1500 steps, density lr 1.0: 0 -> 24.05 dB,
-    # 39.7 samples a ray, 162 CPU s; 0.1 -> 24.08, 26.5, 120 s; 0.3 -> 22.61, 23.1, 103 s
-    opacity_entropy: float = 0.1
+    # 39.7 samples a ray, 162 CPU s; 0.1 -> 24.08, 26.5, 120 s; 0.3 -> 22.61, 23.1, 103 s.
+    # None: 0.1 for an object whose surroundings are left to the background, 0 when the field's box holds
+    # everything the cameras see (box="points", or a forward-facing capture): there nearly every ray ends
+    # on a surface, and the entropy's barrier at opacity 0.5 keeps empty what the init left empty. By
+    # measurement (one thread each): DTU-20, 3 minutes, 21.38 dB with 0.1 vs 19.67 without; fern, 3
+    # minutes, 17.02 vs 22.32; the synth composition's room (box="points"), 5 minutes, 26.68 vs 28.60
+    opacity_entropy: float | None = None
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
@@ -108,8 +116,11 @@ class TrainConfig:
     # at infinity and smears them) vs 27.13 with "points"
     box: str = "scene"
     # real captures have a stand and a table reaching out of the product box, which an environment map
-    # at infinity cannot explain (None: 1.0 with a constant background, 1.5 with an environment map;
-    # measured on synth: +1.6 dB)
+    # at infinity cannot explain (None: 1.0 with a constant background or a forward-facing capture, 1.5
+    # with an environment map otherwise; measured on synth: +1.6 dB). A forward-facing capture's scene box
+    # already spans its points from the nearest to the far wall, and 1.5 x it reaches back to the cameras,
+    # where fog in front of one camera explains its view alone (fern, 3 minutes, without the entropy:
+    # 22.32 dB at 1.5, 23.06 at 1.0)
     box_scale: float | None = None
     box_margin: float = 0.02
     # geometric initialisation from the scene's sparse points: outlier filter + Poisson surface ->
@@ -158,6 +169,12 @@ class Trainer:
             kind = "constant" if scene.format in ("blender", "dnerf", "dnerf-npz") else "envmap"
         self.envmap = EnvironmentMap(config.envmap_height) if kind == "envmap" else None
         self.notes: list[str] = []  # what the priors did, for the log
+        spread = scene.cameras[self.train_frames].view_spread_degrees()
+        self.forward_facing = spread < FORWARD_FACING_DEGREES
+        if self.forward_facing:
+            self.notes.append(f"forward-facing capture (view axes within {spread:.0f} degrees of their mean)")
+        self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else \
+            0.0 if (config.box == "points" or self.forward_facing) else 0.1
         points, colors = self._sparse_points()
         self.box = self._field_box(points)
         self.background = torch.as_tensor(scene.background, dtype=torch.float32)
@@ -240,7 +257,8 @@ class Trainer:
         cfg = self.config
         box = torch.as_tensor(self.scene.scene_box, dtype=torch.float32)
         if cfg.box == "scene":
-            scale = cfg.box_scale if cfg.box_scale is not None else (1.5 if self.envmap else 1.0)
+            scale = cfg.box_scale if cfg.box_scale is not None else \
+                (1.5 if self.envmap is not None and not self.forward_facing else 1.0)
             centre, half = box.mean(0), 0.5 * (box[1] - box[0]) * scale
             return torch.stack([centre - half, centre + half])
         if cfg.box != "points":
@@ -486,10 +504,10 @@ class Trainer:
 
     def _opacity_entropy(self, opacity: torch.Tensor) -> torch.Tensor | float:
         """``opacity_entropy`` x the mean binary entropy of the rays' ``opacity (N,)`` (0 when off)."""
-        if self.config.opacity_entropy <= 0:
+        if self.opacity_entropy <= 0:
             return 0.0
         o = opacity.clamp(1e-5, 1 - 1e-5)
-        return self.config.opacity_entropy * -(o * o.log() + (1 - o) * (1 - o).log()).mean()
+        return self.opacity_entropy * -(o * o.log() + (1 - o) * (1 - o).log()).mean()
 
     def state_dict(self) -> dict:
         """Everything but the field itself that a resumed run needs."""
