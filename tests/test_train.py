@@ -174,4 +174,6 @@ def test_forward_facing_capture_keeps_the_box_off_the_cameras_and_the_entropy_of
     around = _trainer(small_scene)  # cameras around the product: the entropy stays on
     assert not around.forward_facing and around.opacity_entropy == 0.1
     assert _trainer(small_scene, box="points").opacity_entropy == 0.0  # the room: the field holds everything
+    # from an empty grid every ray starts near opacity 0, where the entropy would hold it
+    assert _trainer(small_scene, init_from_points=False).opacity_entropy == 0.0
     assert _trainer(small_scene, opacity_entropy=0.05).opacity_entropy == 0.05  # set by hand: kept

@@ -95,7 +95,11 @@ class TrainConfig:
     # everything the cameras see (box="points", or a forward-facing capture): there nearly every ray ends
     # on a surface, and the entropy's barrier at opacity 0.5 keeps empty what the init left empty. By
     # measurement (one thread each): DTU-20, 3 minutes, 21.38 dB with 0.1 vs 19.67 without; fern, 3
-    # minutes, 17.02 vs 22.32; the synth composition's room (box="points"), 5 minutes, 26.68 vs 28.60
+    # minutes, 17.02 vs 22.32; the synth composition's room (box="points"), 5 minutes, 26.68 vs 28.60.
+    # Also 0 without the init from points: from an empty grid every ray starts near opacity 0, where the
+    # entropy holds it (DTU-20 without priors, 3 minutes: 6.78 dB, 1 % of the box occupied, the
+    # environment map explaining everything, vs 18.19 without the entropy; starting it at 20 % or 40 %
+    # of the budget instead: 18.24, 17.95)
     opacity_entropy: float | None = None
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
@@ -173,8 +177,6 @@ class Trainer:
         self.forward_facing = spread < FORWARD_FACING_DEGREES
         if self.forward_facing:
             self.notes.append(f"forward-facing capture (view axes within {spread:.0f} degrees of their mean)")
-        self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else \
-            0.0 if (config.box == "points" or self.forward_facing) else 0.1
         points, colors = self._sparse_points()
         self.box = self._field_box(points)
         self.background = torch.as_tensor(scene.background, dtype=torch.float32)
@@ -209,6 +211,12 @@ class Trainer:
                               f"{'on' if self.initialised_from_points else 'off (fewer than 50 inside the box)'}")
         if self.prior is not None and config.depth_prior:
             self._add_depth_prior()
+        self.opacity_entropy = config.opacity_entropy
+        if self.opacity_entropy is None:
+            why = ("forward-facing capture" if self.forward_facing else "the box holds the whole scene" if config.box == "points"
+                   else "no initial surface" if not self.initialised_from_points else None)
+            self.opacity_entropy = 0.0 if why else 0.1
+            self.notes.append(f"opacity entropy: {'off (' + why + ')' if why else 'on'}")
         self.optimizer = self._make_optimizer()
         self.step = 0
         self.elapsed = 0.0  # training seconds so far (survives a resume)
