@@ -77,7 +77,7 @@ def test_time_loss_gradient_matches_finite_differences():
                 p.sub_(sign * eps * d)
     numeric = (values[0] - values[1]) / (2 * eps)
     assert abs(float(analytic) - float(numeric)) < 1e-6 * max(1.0, abs(float(numeric)))
-    assert float(loss) > 0
+    assert loss.item() > 0
 
 
 def test_region_from_label_maps_holds_the_moving_product():
