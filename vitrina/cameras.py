@@ -73,11 +73,16 @@ class Cameras:
         """Camera centres in world space, (N, 3)."""
         return self.c2w[:, :3, 3]
 
+    @property
+    def view_axes(self) -> np.ndarray:
+        """Unit viewing directions in world space, (N, 3) (OpenGL cameras look down -z)."""
+        axes = -self.c2w[:, :3, 2]
+        return axes / np.linalg.norm(axes, axis=1, keepdims=True)
+
     def view_spread_degrees(self) -> float:
         """The largest angle between a camera's viewing axis and the cameras' mean axis, degrees:
         ~10 for a forward-facing capture (LLFF's fern), 60-90 for cameras around an object."""
-        axes = -self.c2w[:, :3, 2]  # OpenGL cameras look down -z
-        axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+        axes = self.view_axes
         mean = axes.mean(0)
         mean = mean / max(np.linalg.norm(mean), 1e-12)
         return float(np.degrees(np.arccos(np.clip(axes @ mean, -1.0, 1.0))).max())

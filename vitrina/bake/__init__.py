@@ -11,7 +11,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-
 from vitrina.bake.bake import BakeResult, asset_background, bake, psnr, render_field
 from vitrina.bake.config import PRESETS, BakeConfig, LodConfig, preset
 

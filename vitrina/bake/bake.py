@@ -26,13 +26,13 @@ from vitrina.render.fused import render_rays_fused
 MAX_HALVINGS = 12  # of the pruning threshold (a factor of 4096) before pruning is given up
 
 
-
 def asset_background(extra: dict, log=print) -> tuple[float, float, float]:
     """The constant background an asset stores for a run's checkpoint ``extra``; an environment map is
     not baked (said in the log)."""
     if extra.get("envmap") is not None:
         log("  note: the run's environment map is not baked; the asset shows its constant background colour")
     return tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
+
 
 @dataclass
 class BakeResult:

@@ -256,8 +256,7 @@ def estimate_scene_box(cameras: Cameras, points: np.ndarray | None = None) -> np
 def focus_point(cameras: Cameras) -> np.ndarray:
     """The world point closest (least squares) to every camera's optical axis, ``(3,)``."""
     centers = cameras.centers
-    axes = -cameras.c2w[:, :3, 2]  # OpenGL cameras look down -z
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    axes = cameras.view_axes
     projectors = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
     a = projectors.sum(0)
     b = np.einsum("nij,nj->i", projectors, centers)

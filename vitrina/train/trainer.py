@@ -40,10 +40,10 @@ from vitrina.render.views import render_image
 from vitrina.train.rays import build_ray_bank
 
 
-SEMANTIC_WEIGHTS = (0.1, 0.2, 0.7)
+SEMANTIC_WEIGHTS = (0.1, 0.2, 0.7)  # the paper's L_app weights: background, stand, product
 # a capture whose viewing axes all lie within this angle of their mean is forward-facing (LLFF's fern:
 # 10 degrees; lego-20: 92, DTU-20: 60, the synth composition's room: 75)
-FORWARD_FACING_DEGREES = 30.0  # the paper's L_app weights: background, stand, product
+FORWARD_FACING_DEGREES = 30.0
 
 
 @dataclass
@@ -211,12 +211,7 @@ class Trainer:
                               f"{'on' if self.initialised_from_points else 'off (fewer than 50 inside the box)'}")
         if self.prior is not None and config.depth_prior:
             self._add_depth_prior()
-        self.opacity_entropy = config.opacity_entropy
-        if self.opacity_entropy is None:
-            why = ("forward-facing capture" if self.forward_facing else "the box holds the whole scene" if config.box == "points"
-                   else "no initial surface" if not self.initialised_from_points else None)
-            self.opacity_entropy = 0.0 if why else 0.1
-            self.notes.append(f"opacity entropy: {'off (' + why + ')' if why else 'on'}")
+        self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else self._auto_opacity_entropy()
         self.optimizer = self._make_optimizer()
         self.step = 0
         self.elapsed = 0.0  # training seconds so far (survives a resume)
@@ -259,6 +254,20 @@ class Trainer:
                 column = self.field.colour[:, c * dc]
                 column[known.reshape(-1)] = logit[0, c].reshape(-1)[known.reshape(-1)]
         return True
+
+    def _auto_opacity_entropy(self) -> float:
+        """``opacity_entropy=None``: 0.1, or 0 where it is off by measurement (see :class:`TrainConfig`)."""
+        if self.forward_facing:
+            why = "forward-facing capture"
+        elif self.config.box == "points":
+            why = "the box holds the whole scene"
+        elif not self.initialised_from_points:
+            why = "no initial surface"
+        else:
+            self.notes.append("opacity entropy: on")
+            return 0.1
+        self.notes.append(f"opacity entropy: off ({why})")
+        return 0.0
 
     def _field_box(self, points) -> torch.Tensor:
         """The field's ``(2, 3)`` box for ``config.box`` (see :class:`TrainConfig`)."""
