@@ -178,3 +178,16 @@ def test_a_non_cubic_box_bakes_to_cubic_voxels_and_loads():
     for i in range(2):
         ref = render_field(field, cams, i, level.voxel_size, None, (1, 1, 1), 1e-3)
         assert psnr(scene.render(cams, i, RenderConfig(lod=False))["rgb"], ref) >= 30
+
+
+def test_baking_a_view_dependent_field_says_the_asset_keeps_its_diffuse_part(tmp_path):
+    from vitrina.bake import bake_run
+    from vitrina.train.checkpoint import save_field
+
+    messages = []
+    for degree in (0, 1):
+        save_field(tmp_path / f"field{degree}.pt", textured_field(24, degree))
+        report = bake_run(tmp_path / f"field{degree}.pt", tmp_path / f"a{degree}.vitrina",
+                          BakeConfig(**FAST, levels=1), log=messages.append)
+        assert report["bytes"] > 0
+        assert sum("view-dependent" in m for m in messages) == degree

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from vitrina.evaluate import psnr
+from vitrina.fields.grid import GridFieldConfig
 from vitrina.synth import SynthConfig, render_static
 from vitrina.train import SEMANTIC_WEIGHTS, TrainConfig, Trainer
 
@@ -177,3 +178,23 @@ def test_forward_facing_capture_keeps_the_box_off_the_cameras_and_the_entropy_of
     # from an empty grid every ray starts near opacity 0, where the entropy would hold it
     assert _trainer(small_scene, init_from_points=False).opacity_entropy == 0.0
     assert _trainer(small_scene, opacity_entropy=0.05).opacity_entropy == 0.05  # set by hand: kept
+
+
+def test_view_dependent_colour_fits_the_glossy_dtu_skull(data_dir):
+    """``--sh-degree 1`` on DTU at 200x150, 20 views, 800 steps: held-out views inside the mask beat RGB
+    colour by > 1 dB (measured 19.83 -> 22.20), the training views too (21.09 -> 23.87)."""
+    from vitrina.datasets import load
+
+    scene = load(data_dir / "dtu_scan65_800").downscaled(4)
+    train = np.unique(np.linspace(0, len(scene) - 1, 20).round().astype(int))
+    test = np.setdiff1d(np.arange(len(scene)), train)[::4]
+    scores = {}
+    for degree in (0, 1):
+        config = TrainConfig(budget_minutes=5, max_steps=800, rays_per_step=2048, log_every=10_000,
+                             resolution_schedule=((0.0, 32), (0.3, 64)), field=GridFieldConfig(sh_degree=degree))
+        trainer = Trainer(scene, config, train, log=lambda record: None)
+        trainer.fit()
+        scores[degree] = [np.mean([psnr(trainer.render_frame(int(i)), scene.load_image(int(i)),
+                                        scene.load_mask(int(i)) > 0) for i in frames]) for frames in (test, train[::4])]
+    assert scores[1][0] >= scores[0][0] + 1.0, scores
+    assert scores[1][1] >= scores[0][1] + 1.0, scores

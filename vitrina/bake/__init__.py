@@ -24,6 +24,10 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     from vitrina.train.checkpoint import load_field
 
     field, occupancy, extra = load_field(run)
+    if field.config.sh_degree > 0:  # the asset and its viewers have one colour per voxel
+        log("note: this field's colour is view-dependent (--sh-degree 1); the asset keeps only its diffuse "
+            "part, which can look far worse than the field (DTU-20: 13 dB vs 24); for an asset, train with "
+            "--sh-degree 0")
     start = time.perf_counter()
     result = bake(field, config, occupancy, background=asset_background(extra, log), log=log)
     write_asset(out, result.asset)
