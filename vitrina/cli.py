@@ -80,7 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--box", choices=["scene", "points"], default="scene",
                        help="the field's box: the scene box (default), or around the sparse points, for a room "
                             "whose walls and floor belong to the scene (e.g. the static side of vitrina compose)")
-    train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0, help="1: view-dependent colour")
+    train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
+                       help="1: view-dependent colour, for the field only: a baked asset keeps one colour per voxel "
+                            "(see README)")
     train.add_argument("--priors", default="init,poisson", metavar="LIST",
                        help="priors to use: a comma list of init (start from the points), poisson (densify them), "
                             "depth (L_geo; needs poisson; off by default, see README), semantic (class weights "
