@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from vitrina.bake.bake import BakeResult, asset_background, bake, psnr, render_field
+from vitrina.bake.bake import BakeResult, asset_background, bake, note_view_dependent, psnr, render_field
 from vitrina.bake.config import PRESETS, BakeConfig, LodConfig, preset
 
 __all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "bake", "bake_run", "preset", "psnr", "render_field"]
@@ -24,10 +24,7 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     from vitrina.train.checkpoint import load_field
 
     field, occupancy, extra = load_field(run)
-    if field.config.sh_degree > 0:  # the asset and its viewers have one colour per voxel
-        log("note: this field's colour is view-dependent (--sh-degree 1); the asset keeps only its diffuse "
-            "part, which can look far worse than the field (DTU-20: 13 dB vs 24); for an asset, train with "
-            "--sh-degree 0")
+    note_view_dependent(field, log)
     start = time.perf_counter()
     result = bake(field, config, occupancy, background=asset_background(extra, log), log=log)
     write_asset(out, result.asset)

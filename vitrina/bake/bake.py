@@ -34,6 +34,15 @@ def asset_background(extra: dict, log=print) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
 
 
+def note_view_dependent(grid, log=print) -> None:
+    """Say so when ``grid`` (a :class:`GridField`) has view-dependent colour: the asset and its viewers
+    have one colour per voxel, so only its diffuse part is baked."""
+    if grid.config.sh_degree > 0:
+        log("  note: this field's colour is view-dependent (--sh-degree 1); the asset keeps only its diffuse "
+            "part, which can look far worse than the field (DTU-20: 13 dB vs 24); for an asset, train with "
+            "--sh-degree 0")
+
+
 @dataclass
 class BakeResult:
     asset: Asset  # what goes into the file (pruned, quantized)

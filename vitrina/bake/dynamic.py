@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from vitrina.asset import Deformation, DynamicObject
-from vitrina.bake.bake import asset_background, bake
+from vitrina.bake.bake import asset_background, bake, note_view_dependent
 from vitrina.bake.config import BakeConfig
 from vitrina.fields.deformation import DeformedField
 from vitrina.fields.grid import GridField
@@ -123,6 +123,7 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 
     from vitrina.train.dynamic import load_dynamic
 
     placed, extra = load_dynamic(run)
+    note_view_dependent(placed.field.canonical, log)
     asset, report = bake_dynamic(placed.field, config, placed.occupancy, asset_background(extra, log), keyframes, log=log)
     write_asset(out, asset)
     report = dict(report)
@@ -140,6 +141,8 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int =
     if blend is not None:
         log(f"  note: the asset composites densities additively; the composition's fixed blend {blend} is not baked")
     background = asset_background(extra, log)
+    for grid in (static.field, dynamic.field.canonical):
+        note_view_dependent(grid, log)
     log("  static scene")
     result = bake(static.field, config, static.occupancy, background=background, log=log)
     transform = np.eye(4)
