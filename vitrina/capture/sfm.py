@@ -111,7 +111,9 @@ def reconstruct(image_dir: Path, work_dir: Path, names: list[str], *, camera_mod
         start = time.perf_counter()
         if matcher == "exhaustive":
             log(f"matching: exhaustive, {n * (n - 1) // 2} pairs")
-            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.num_threads = 1
+            pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = min(10, n - 1)
@@ -232,10 +234,14 @@ def triangulate_known_poses(scene: Scene, *, max_features: int = 8192, with_dept
         db = work / "database.db"
         with quiet_colmap():
             pycolmap.set_random_seed(seed)
+            # one thread each for SIFT and matching: threaded, either gives different points run to run
+            # even with the seed set (lego-20: 282-290 points, which moved a test's step-0 loss across
+            # its bound); single-threaded, 292 every time, for ~3 s more on 20 views
+            extraction = _extraction_options(max_features)
+            extraction.num_threads = 1
             pycolmap.extract_features(db, work / "images", image_names=names,
                                       camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
-                                      extraction_options=_extraction_options(max_features),
-                                      device=pycolmap.Device.cpu)
+                                      extraction_options=extraction, device=pycolmap.Device.cpu)
             # The database's ids (camera = rig, image = frame) are reused so the triangulator finds them.
             rec = pycolmap.Reconstruction()
             database = pycolmap.Database.open(db)
@@ -252,7 +258,9 @@ def triangulate_known_poses(scene: Scene, *, max_features: int = 8192, with_dept
                         pycolmap.Rigid3d(cams.w2c_cv(k)[:3, :4]))
             finally:
                 database.close()
-            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.num_threads = 1
+            pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
             (work / "triangulated").mkdir()
             rec = pycolmap.triangulate_points(rec, db, work / "images", work / "triangulated",
                                               refine_intrinsics=False)
