@@ -198,3 +198,13 @@ def test_view_dependent_colour_fits_the_glossy_dtu_skull(data_dir):
                                         scene.load_mask(int(i)) > 0) for i in frames]) for frames in (test, train[::4])]
     assert scores[1][0] >= scores[0][0] + 1.0, scores
     assert scores[1][1] >= scores[0][1] + 1.0, scores
+
+
+def test_convergence_waits_for_the_last_growth_stage(small_scene):
+    """A coarse grid's loss levels off at what it can hold: the convergence test must not end a run
+    that still has a growth stage to go (lego-20 once stopped at 64^3 after 31 s of 10 minutes)."""
+    trainer = _trainer(small_scene, init_from_points=False, max_steps=200, converge_window=20, converge_tol=10.0,
+                       converge_tail=7, resolution_schedule=((0.0, 24), (0.5, 32)))  # any change counts as converged
+    fit = trainer.fit()
+    assert trainer.field.resolution == 32
+    assert fit["converged_at"] == 140 and fit["steps"] == 147  # the stage began at step 100: two windows after it

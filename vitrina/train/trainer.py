@@ -74,7 +74,13 @@ class TrainConfig:
     density_lr: float | None = 1.0  # None: lr
     # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
     phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
-    appearance_loss: str = "mse"  # "mse" or "l1"
+    # "mse" or "l1". Measured (held-out PSNR, MSE vs L1): at equal steps, one thread, L1 wins around an
+    # object (lego-20, 4000 steps, 25.49 vs 25.72 and 25.85; DTU-20, 3000 steps, 20.48 vs 20.91; synth
+    # watch, 2500 steps, 24.46 vs 27.88) and loses on fern (3000 steps, 23.70 vs 22.81); but its steps
+    # are slower (more samples a ray), and at the 10-minute budget DTU-20 ends at 22.00 with MSE (12.3 k
+    # steps) vs 21.69 with L1 (9.5 k); lego-20 26.94 with L1 (12.7 k steps) vs 26.68 with MSE (18.8 k,
+    # an earlier day). Not a clear win where it is scored, so MSE stays
+    appearance_loss: str = "mse"
     # weights of L_app per class (background, stand, product), e.g. SEMANTIC_WEIGHTS; None: uniform.
     # Uniform by measurement (issue 5): DTU-20, product-region PSNR after 3000 steps 18.67 uniform vs
     # 15.35 with the paper's 0.1 / 0.2 / 0.7 (2-minute budget: 18.92 vs 17.48); synth +0.6 to +1.0 dB
@@ -149,7 +155,9 @@ class TrainConfig:
     depth_rays_per_step: int = 512
     # convergence: stop when the mean loss of the last `converge_window` steps differs from the
     # window before by less than `converge_tol` (relative), then train `converge_tail` more steps at
-    # a tenth of the learning rate
+    # a tenth of the learning rate. Tested only at the last growth stage: a coarse grid's loss levels
+    # off at what it can hold (lego-20 "converged" at 64^3 after 2000 steps, 31 s of a 10-minute
+    # budget, and ended at 23.0 dB)
     converge_window: int = 500
     converge_tol: float = 1e-5
     converge_tail: int = 200
@@ -459,6 +467,9 @@ class Trainer:
     def _check_convergence(self, loss: float) -> None:
         """The paper's test: the mean loss over a window changed by < converge_tol (relative)."""
         cfg, w = self.config, self.config.converge_window
+        if self.stage < len(cfg.resolution_schedule):  # the grid will grow: its loss is not final
+            self.losses.clear()
+            return
         self.losses.append(loss)
         if self.tail_end is not None or w <= 0 or len(self.losses) < 2 * w or self.step % w:
             return
