@@ -78,8 +78,8 @@ class TrainConfig:
     # object (lego-20, 4000 steps, 25.49 vs 25.72 and 25.85; DTU-20, 3000 steps, 20.48 vs 20.91; synth
     # watch, 2500 steps, 24.46 vs 27.88) and loses on fern (3000 steps, 23.70 vs 22.81); but its steps
     # are slower (more samples a ray), and at the 10-minute budget DTU-20 ends at 22.00 with MSE (12.3 k
-    # steps) vs 21.69 with L1 (9.5 k); lego-20 26.94 with L1 (12.7 k steps) vs 26.68 with MSE (18.8 k,
-    # an earlier day). Not a clear win where it is scored, so MSE stays
+    # steps) vs 21.69 with L1 (9.5 k); lego-20 26.51 with MSE (17.6 k) vs 26.94 with L1 (12.7 k). Up on
+    # one scored protocol, down on the other: MSE stays
     appearance_loss: str = "mse"
     # weights of L_app per class (background, stand, product), e.g. SEMANTIC_WEIGHTS; None: uniform.
     # Uniform by measurement (issue 5): DTU-20, product-region PSNR after 3000 steps 18.67 uniform vs
