@@ -161,7 +161,7 @@ def main() -> None:
             if priors and args.semantic_ablation:
                 new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True,
                                 save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=args.sh_degree,
-                       appearance_loss=args.appearance_loss))
+                                appearance_loss=args.appearance_loss))
             rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
             for r in new:

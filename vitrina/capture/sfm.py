@@ -111,9 +111,7 @@ def reconstruct(image_dir: Path, work_dir: Path, names: list[str], *, camera_mod
         start = time.perf_counter()
         if matcher == "exhaustive":
             log(f"matching: exhaustive, {n * (n - 1) // 2} pairs")
-            matching = pycolmap.FeatureMatchingOptions()
-            matching.num_threads = 1
-            pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = min(10, n - 1)
