@@ -146,7 +146,7 @@ def main() -> None:
     parser.add_argument("--semantic-ablation", action="store_true",
                         help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (issue 5's comparison)")
     parser.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
-                        help="1: view-dependent colour (the field only: the asset keeps its diffuse part, see README)")
+                        help="1: view-dependent colour (degree-1 spherical harmonics, see README)")
     parser.add_argument("--appearance-loss", choices=["mse", "l1"], default=None,
                         help="L_app (default: the trainer's, MSE; see TrainConfig.appearance_loss)")
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",

@@ -34,3 +34,18 @@ def dense_density(field: GridField, origin, voxel_size: float, dims) -> np.ndarr
     pts = np.stack(np.meshgrid(*ticks, indexing="ij"), -1).reshape(-1, 3)
     with torch.no_grad():
         return field.query_density(torch.from_numpy(pts).float()).numpy().reshape(dims)
+
+
+def glossy_field(resolution: int = 40) -> GridField:
+    """:func:`textured_field` with view-dependent colour (degree-1 SH): per channel a smooth pattern
+    of degree-1 coefficients, up to ~1.5 logit units of change with the direction (highlights)."""
+    field = textured_field(resolution, sh_degree=1)
+    t = torch.linspace(-1, 1, resolution)
+    x, y, z = torch.meshgrid(t, t, t, indexing="ij")
+    with torch.no_grad():
+        view = field.colour.view(resolution, resolution, resolution, 3, 4)
+        for ch in range(3):
+            view[..., ch, 1] = 2.0 * torch.cos(2 * x + ch)
+            view[..., ch, 2] = 2.0 * torch.sin(3 * y - ch)
+            view[..., ch, 3] = 2.0 * torch.cos(2 * z + 2 * ch)
+    return field

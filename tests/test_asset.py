@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from vitrina.asset import ALIGN, MAGIC, Asset, QuantizedLevel, StaticObject, asset_bytes, parse_asset, read_asset, \
-    write_asset
+from vitrina.asset import ALIGN, MAGIC, Asset, Deformation, DynamicObject, QuantizedLevel, StaticObject, \
+    asset_bytes, parse_asset, read_asset, write_asset
 from vitrina.cameras import Cameras, look_at
 from vitrina.errors import VitrinaError
 from vitrina.player import PlayerScene, RenderConfig
@@ -50,6 +50,34 @@ def test_bytes_round_trip_is_exact(tmp_path):
         assert (a.voxel_size, a.dims, a.rgb_bits, a.rgb_min, a.density_max) == \
                (b.voxel_size, b.dims, b.rgb_bits, b.rgb_min, b.density_max)
     assert not list(tmp_path.glob(".*tmp*"))  # the temporary file was renamed away
+
+
+def glossy_asset(seed: int = 0) -> Asset:
+    """:func:`random_asset` with view-dependent colour on every level."""
+    rng = np.random.default_rng(seed)
+    asset = random_asset(seed)
+    for level in asset.static.levels:
+        level.view = rng.integers(0, 256, level.rgb.shape + (9,), dtype=np.uint8)
+        level.view_min, level.view_max = tuple(-3.0 + 0.1 * j for j in range(9)), tuple(2.0 + 0.1 * j for j in range(9))
+    return asset
+
+
+def test_view_dependent_colour_round_trips_and_old_fields_stay_put(tmp_path):
+    asset = glossy_asset()
+    data = asset_bytes(asset)
+    back = parse_asset(data)
+    assert asset_bytes(back) == data
+    for a, b in zip(asset.static.levels, back.static.levels):
+        assert np.array_equal(a.view, b.view) and a.view_min == b.view_min and a.view_max == b.view_max
+        assert b.nbytes == a.indirection.nbytes + a.rgb.nbytes + a.density.nbytes + a.view.nbytes
+    # without view-dependent colour the bytes are those of a file written before it existed: no new keys
+    assert b'"view"' not in asset_bytes(random_asset()) and b'"view_min"' not in asset_bytes(random_asset())
+    # and the player decodes the coefficients as the format says: min + q / 255 * (max - min)
+    scene = PlayerScene.from_asset(back)
+    level = asset.static.levels[0]
+    expected = np.asarray(level.view_min) + level.view[0].reshape(-1, 9) / 255.0 * (
+        np.asarray(level.view_max) - np.asarray(level.view_min))
+    np.testing.assert_allclose(scene.view[:512], expected, rtol=1e-6, atol=1e-6)
 
 
 def test_layout_header_chunks_and_alignment():
@@ -128,6 +156,29 @@ def test_reader_checks_offsets_ranges_and_consistency():
     view = doc["views"][doc["objects"][0]["levels"][0]["indirection"]]
     struct.pack_into("<i", bad, 28 + struct.unpack_from("<I", data, 12)[0] + view["offset"], 10 ** 6)
     assert "points outside" in one_line_error(bytes(bad))
+
+
+def test_reader_checks_the_view_dependent_colour():
+    data = asset_bytes(glossy_asset())
+    doc = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    cases = [
+        (lambda lv: lv.update(view_min=lv["view_max"][:-1] + [99.0]), "view_min exceeds"),
+        (lambda lv: lv.update(view_max=[1e9] * 9), "outside"),
+        (lambda lv: lv.update(view_min=[0.0] * 8), "list of 9"),
+        (lambda lv: lv.update(view=lv["rgb"]), "bytes"),
+        (lambda lv: lv.pop("view_max"), "lacks 'view_max'"),
+    ]
+    for mutate, expected in cases:
+        mutated = json.loads(json.dumps(doc))
+        mutate(mutated["objects"][0]["levels"][0])
+        assert expected in one_line_error(repack(mutated, data)), expected
+    # a moving object beside view-dependent colour: the viewers do not draw that pair
+    asset = glossy_asset()
+    still = Deformation(BOX, np.zeros((1, 2, 2, 2, 3), np.uint8), (0.0,) * 3, (0.0,) * 3, BOX, np.ones((1, 1, 1), np.uint8))
+    asset.dynamic = [DynamicObject([random_level(np.random.default_rng(1), 0)], [], BOX, still)]
+    assert "view-dependent colour and dynamic objects" in one_line_error(asset_bytes(asset))
+    asset.static = random_asset().static
+    assert len(parse_asset(asset_bytes(asset)).dynamic) == 1  # the same file without view-dependent colour
 
 
 def test_unknown_objects_are_skipped_not_refused():

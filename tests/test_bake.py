@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from _fields import dense_density, textured_field
+from _fields import dense_density, glossy_field, textured_field
 from vitrina.asset import asset_bytes, parse_asset
 from vitrina.bake import BakeConfig, LodConfig, bake, preset, psnr, render_field
 from vitrina.bake.bake import level_grid
-from vitrina.bake.sampling import candidate_bricks, probe_occupancy, sample_bricks
+from vitrina.bake.sampling import candidate_bricks, halton, probe_occupancy, sample_bricks
 from vitrina.errors import VitrinaError
 from vitrina.fields.grid import GridField, GridFieldConfig, trilinear
 from vitrina.player import PlayerScene, RenderConfig, orbit_cameras
@@ -180,14 +180,54 @@ def test_a_non_cubic_box_bakes_to_cubic_voxels_and_loads():
         assert psnr(scene.render(cams, i, RenderConfig(lod=False))["rgb"], ref) >= 30
 
 
-def test_baking_a_view_dependent_field_says_the_asset_keeps_its_diffuse_part(tmp_path):
+def test_baking_a_view_dependent_field_keeps_it_and_says_so(tmp_path):
+    from vitrina.asset import read_asset
     from vitrina.bake import bake_run
     from vitrina.train.checkpoint import save_field
 
-    messages = []
-    for degree in (0, 1):
-        save_field(tmp_path / f"field{degree}.pt", textured_field(24, degree))
-        report = bake_run(tmp_path / f"field{degree}.pt", tmp_path / f"a{degree}.vitrina",
-                          BakeConfig(**FAST, levels=1), log=messages.append)
-        assert report["bytes"] > 0
-        assert sum("view-dependent" in m for m in messages) == degree
+    for degree, kept in ((0, True), (1, True), (1, False)):
+        messages = []
+        save_field(tmp_path / "field.pt", textured_field(24, degree))
+        config = BakeConfig(**FAST, levels=2, view_dependent=kept)
+        bake_run(tmp_path / "field.pt", tmp_path / "a.vitrina", config, log=messages.append)
+        levels = read_asset(tmp_path / "a.vitrina").static.levels
+        assert [lv.view is not None for lv in levels] == [degree == 1 and kept] * 2
+        said = [m for m in messages if "view-dependent" in m]
+        assert len(said) == degree and all(("baked, 9 more bytes" in m) == kept for m in said)
+
+
+def test_view_vectors_reproduce_the_fields_colour_along_any_direction():
+    """One sample per voxel: sigmoid(logit(diffuse) + a . d) from the bake equals the field's
+    query_rgb(points, d) at the sampled point (the view vectors are the SH basis, rewritten)."""
+    f = glossy_field(24)
+    vs, origin, _, _ = level_grid(f.box.numpy().astype(np.float64), 32, 0, 8)
+    positions = np.array([[1, 1, 1], [2, 2, 1], [1, 2, 3]])
+    values = sample_bricks(f, origin, vs, 8, positions, 1, np.random.default_rng(3), view=True)
+    # the one sample point of each voxel: the Halton point shifted by the same rng draw
+    local = np.stack(np.meshgrid(*[np.arange(8)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    shift = np.random.default_rng(3).random((len(positions), 512, 3))
+    points = origin + (positions[:, None] * 8 + local[None] + np.mod(halton(1)[0] + shift, 1.0)) * vs
+    dirs = np.random.default_rng(4).normal(size=points.shape)
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    with torch.no_grad():
+        truth = f.query_rgb(torch.from_numpy(points.reshape(-1, 3)).float(),
+                            torch.from_numpy(dirs.reshape(-1, 3)).float()).numpy().reshape(points.shape)
+    diffuse, a = values[..., :3], values[..., 4:].reshape(*values.shape[:2], 3, 3)
+    logit = np.log(diffuse / (1 - diffuse)) + (a * dirs[:, :, None]).sum(-1)
+    np.testing.assert_allclose(1 / (1 + np.exp(-logit)), truth, atol=2e-4)
+    assert np.abs(truth - diffuse).max() > 0.2  # the directions matter
+
+
+def test_a_view_dependent_bake_renders_the_fields_highlights():
+    """Player vs the field's own render, both view-dependent (check views, level 0): the baked view
+    vectors are worth many dB over the diffuse part alone."""
+    f = glossy_field(40)
+    scores = {}
+    for kept in (True, False):
+        result = bake(f, BakeConfig(**FAST, levels=1, view_dependent=kept), log=lambda *_: None)
+        scene = PlayerScene.from_asset(parse_asset(asset_bytes(result.asset)))
+        cams = orbit_cameras(f.box.numpy(), 3, 48, 48)
+        step = result.raw[0].voxel_size
+        scores[kept] = min(psnr(scene.render(cams, i, RenderConfig(lod=False, early_stop=1e-3))["rgb"],
+                                render_field(f, cams, i, step, None, (1, 1, 1), 1e-3)) for i in range(3))
+    assert scores[True] >= 30.0 and scores[False] <= scores[True] - 8.0, scores

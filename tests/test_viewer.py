@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, read_asset, write_asset
-from vitrina.bake import BakeConfig, bake_run, psnr
+from vitrina.bake import BakeConfig, bake, bake_run, psnr
 from vitrina.bake.bake import level_grid, quantize_level
 from vitrina.cli import main
 from vitrina.player import PlayerScene, SparseLevel, cameras_from_json, orbit_cameras
@@ -146,6 +146,32 @@ def test_page_renders_the_players_image(browser, lego_asset):
     assert errors == []
     costs = 40 * np.square(scales)  # ms: within -20% / +15% of the target once settled
     assert 0.8 * 1000 / 90 <= costs.min() and costs.max() <= 1.15 * 1000 / 90
+
+
+def test_page_renders_view_dependent_colour_as_the_player(browser, tmp_path):
+    """An asset with view-dependent colour (a glossy analytic field): the shader's image is the player's,
+    and far from the player's image of the same asset without its view vectors."""
+    from _fields import glossy_field
+
+    result = bake(glossy_field(40), BakeConfig(resolution=64, samples=4, check_views=2, check_size=48, levels=2),
+                  log=lambda *_: None)
+    path = write_asset(tmp_path / "glossy.vitrina", result.asset)
+    asset = read_asset(path)
+    player = PlayerScene.from_asset(asset)
+    diffuse = PlayerScene.from_asset(asset)
+    diffuse.has_view = False
+    cams = orbit_cameras(asset.box, 3, 96, 80)
+    with Served(path) as server:
+        page, errors = open_page(browser, server.url + "?scale=1")
+        assert page.evaluate("() => window.vitrina.ready") is True
+        for i in (0, 1):
+            image = image_of(page.evaluate("camera => window.vitrina.renderCamera(camera)", camera_json(cams, i)))
+            ref = player.render(cams, i)["rgb"]
+            assert object_fraction(image, asset.background) > 0.05
+            assert psnr(image, ref) >= 30.0
+            assert psnr(image, diffuse.render(cams, i)["rgb"]) <= psnr(image, ref) - 6.0
+        page.close()
+    assert errors == []
 
 
 def test_vr_session_renders_two_eyes_with_the_stereo_offset(browser, lego_asset, iwer_script):

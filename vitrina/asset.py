@@ -6,7 +6,8 @@
 
 A static object is a list of LOD levels; each level is a sparse brick grid: an ``int32`` indirection
 grid over the level's bricks (-1: empty brick) and a pool of bricks, colour packed 5-6-5 (or any
-``rgb_bits``) into ``uint16`` with per-channel min/max, density in ``uint8`` after a gamma curve.
+``rgb_bits``) into ``uint16`` with per-channel min/max, density in ``uint8`` after a gamma curve,
+and optionally view-dependent colour (nine ``uint8`` coefficients per voxel).
 The reader trusts nothing: magic, version, every length, offset, type and range is checked before
 an array is touched, and any failure is one :class:`~vitrina.errors.VitrinaError` line.
 """
@@ -30,6 +31,8 @@ CHUNK_BIN = b"BIN\x00"
 ALIGN = 16  # every buffer view and the BIN data start on 16 bytes: typed-array views need no copy
 MAX_DIM = 4096  # voxels per axis of one level; bounds the work of a ray (and of a corrupt file)
 MAX_LEVELS = 8
+VIEW_COEFFICIENTS = 9  # view-dependent colour: a 3-vector per colour channel
+MAX_VIEW = 1e3  # |coefficient| bound (logit units per unit of direction)
 _HEADER = struct.Struct("<4sII")
 _CHUNK = struct.Struct("<I4s")
 IDENTITY = tuple(float(v) for v in np.eye(4).ravel())
@@ -58,6 +61,11 @@ class QuantizedLevel:
     density_gamma: float = 0.8
     density_min: float = 0.0  # per scene unit
     density_max: float = 1.0
+    # optional view-dependent colour: ``(N, B, B, B, 9)`` uint8, per channel a 3-vector a_c decoded per
+    # coefficient ``min + q / 255 * (max - min)``; colour_c(d) = sigmoid(logit(diffuse_c) + a_c . d)
+    view: np.ndarray | None = None
+    view_min: tuple[float, ...] = ()
+    view_max: tuple[float, ...] = ()
 
     @property
     def brick_count(self) -> int:
@@ -69,7 +77,8 @@ class QuantizedLevel:
 
     @property
     def nbytes(self) -> int:
-        return self.indirection.nbytes + self.rgb.nbytes + self.density.nbytes
+        return self.indirection.nbytes + self.rgb.nbytes + self.density.nbytes + \
+            (0 if self.view is None else self.view.nbytes)
 
 
 @dataclass
@@ -142,7 +151,7 @@ def _level_json(level: QuantizedLevel, views: list[bytes]) -> dict:
         views.append(np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<")).tobytes())
         return len(views) - 1
 
-    return {
+    out = {
         "voxel_size": float(level.voxel_size), "origin": [float(v) for v in level.origin],
         "dims": [int(v) for v in level.dims], "brick_size": int(level.brick_size),
         "bricks": list(level.bricks), "brick_count": level.brick_count,
@@ -152,6 +161,10 @@ def _level_json(level: QuantizedLevel, views: list[bytes]) -> dict:
         "rgb_max": [float(v) for v in level.rgb_max], "density_gamma": float(level.density_gamma),
         "density_min": float(level.density_min), "density_max": float(level.density_max),
     }
+    if level.view is not None:
+        out |= {"view": view(level.view, "u1"), "view_min": [float(v) for v in level.view_min],
+                "view_max": [float(v) for v in level.view_max]}
+    return out
 
 
 def _box_json(box) -> list:
@@ -318,7 +331,15 @@ def _level(d, binary: memoryview, views: list, box: np.ndarray, where: str) -> Q
         raise _Bad(f"{where}.indirection points outside the {n} bricks of the pool")
     rgb = _array(binary, views, g("rgb"), "u2", (n, b, b, b), f"{where}.rgb")
     density = _array(binary, views, g("density"), "u1", (n, b, b, b), f"{where}.density")
-    return QuantizedLevel(vs, origin, dims, b, ind, rgb, density, bits, rgb_min, rgb_max, gamma, dmin, dmax)
+    view, view_min, view_max = None, (), ()
+    if "view" in d:  # optional: view-dependent colour
+        view_min = _vec(g("view_min"), VIEW_COEFFICIENTS, f"{where}.view_min", -MAX_VIEW, MAX_VIEW)
+        view_max = _vec(g("view_max"), VIEW_COEFFICIENTS, f"{where}.view_max", -MAX_VIEW, MAX_VIEW)
+        if any(a > c for a, c in zip(view_min, view_max)):
+            raise _Bad(f"{where}: a view_min exceeds its view_max")
+        view = _array(binary, views, d["view"], "u1", (n, b, b, b, VIEW_COEFFICIENTS), f"{where}.view")
+    return QuantizedLevel(vs, origin, dims, b, ind, rgb, density, bits, rgb_min, rgb_max, gamma, dmin, dmax,
+                          view, view_min, view_max)
 
 
 def _static(d, binary: memoryview, views: list, box: np.ndarray, where: str) -> StaticObject:
@@ -356,6 +377,8 @@ def _box(value, where: str) -> np.ndarray:
 def _dynamic(d, binary: memoryview, views: list, where: str) -> DynamicObject:
     box = _box(_key(d, "box", where), f"{where}.box")
     canonical = _static(d, binary, views, box, where)  # the same levels, transform and bands as a static object
+    if any(level.view is not None for level in canonical.levels):
+        raise _Bad(f"{where}: a dynamic object's levels cannot have view-dependent colour")
     time_range = _vec(_key(d, "time_range", where), 2, f"{where}.time_range")
     if time_range[1] <= time_range[0]:
         raise _Bad(f"{where}.time_range must be increasing")
@@ -463,6 +486,8 @@ def _parse(data: memoryview) -> Asset:
         static = _static(o, binary, views, box, f"objects[{i}]")
     if static is None:
         raise _Bad("no static object")
+    if dynamic and any(level.view is not None for level in static.levels):
+        raise _Bad("view-dependent colour and dynamic objects in one asset: not supported (re-bake)")
     lod, bake = doc.get("lod", {}), doc.get("bake", {})
     if not isinstance(lod, dict) or not isinstance(bake, dict):
         raise _Bad("lod and bake must be JSON objects")

@@ -81,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the field's box: the scene box (default), or around the sparse points, for a room "
                             "whose walls and floor belong to the scene (e.g. the static side of vitrina compose)")
     train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
-                       help="1: view-dependent colour, for the field only: a baked asset keeps one colour per voxel "
-                            "(see README)")
+                       help="1: view-dependent colour (degree-1 spherical harmonics; ~1.8x a step). It pays on glossy "
+                            "products (DTU's skull: +2 dB) and loses elsewhere; the asset keeps it (see README)")
     train.add_argument("--priors", default="init,poisson", metavar="LIST",
                        help="priors to use: a comma list of init (start from the points), poisson (densify them), "
                             "depth (L_geo; needs poisson; off by default, see README), semantic (class weights "
@@ -255,6 +255,9 @@ def _bake_render_parsers(verbs) -> None:
                       help="lower sigma_th while pruning costs more than this PSNR, dB (default 35; 0: never)")
     bake.add_argument("--lod-distances", type=float, nargs="+", metavar="D",
                       help="LOD switch distances, scene units (default: from eq. 6 and the voxel size)")
+    bake.add_argument("--diffuse-only", action="store_true",
+                      help="bake one colour per voxel even from a view-dependent field (--sh-degree 1): an asset "
+                           "about a quarter the size, without highlights")
     bake.add_argument("--json", action="store_true", help="print the bake report as JSON")
 
     render = verbs.choices["render"]
@@ -360,6 +363,7 @@ def cmd_bake(args) -> int:
                     prune_psnr=None if args.prune_psnr == 0 else args.prune_psnr)
     if args.no_prune:
         config.prune_k = None
+    config.view_dependent = not args.diffuse_only
     from vitrina.bake.dynamic import bake_composition, bake_dynamic_run
     from vitrina.compose import is_composition
     from vitrina.train.dynamic import is_dynamic_run

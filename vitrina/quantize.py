@@ -58,3 +58,29 @@ def dequantize_density(q: np.ndarray, gamma: float, lo: float, hi: float) -> np.
     glo, ghi = lo ** gamma, hi ** gamma
     g = glo + np.asarray(q, dtype=np.float64) / 255.0 * (ghi - glo)
     return (np.maximum(g, 0.0) ** (1.0 / gamma)).astype(np.float32)
+
+
+VIEW_COEFFICIENTS = 9  # per voxel: a 3-vector per colour channel (see docs/asset-format.md, "View-dependent colour")
+VIEW_CLIP_PERCENT = 0.1  # the range ignores this share of outliers at each end (clipped to it)
+
+
+def quantize_view(view: np.ndarray, lo=None, hi=None):
+    """View-dependence coefficients ``(..., 9)`` float -> ``uint8 (..., 9)``, and the ``(min, max)`` per
+    coefficient: linear over the range of the data without the 0.1 % tails at each end (a few barely
+    seen voxels with extreme coefficients would otherwise take the 256 codes from everyone else)."""
+    v = np.asarray(view, dtype=np.float64)
+    flat = v.reshape(-1, VIEW_COEFFICIENTS)
+    if lo is None:
+        lo = np.percentile(flat, VIEW_CLIP_PERCENT, axis=0) if len(flat) else np.zeros(VIEW_COEFFICIENTS)
+    if hi is None:
+        hi = np.percentile(flat, 100 - VIEW_CLIP_PERCENT, axis=0) if len(flat) else np.zeros(VIEW_COEFFICIENTS)
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    q = np.clip(np.rint((v - lo) / span * 255.0), 0, 255).astype(np.uint8)
+    return q, (tuple(lo.tolist()), tuple(hi.tolist()))
+
+
+def dequantize_view(q: np.ndarray, lo, hi) -> np.ndarray:
+    """``uint8 (..., 9)`` -> ``float32 (..., 9)``: ``min + q / 255 * (max - min)`` per coefficient."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    return (lo + np.asarray(q, dtype=np.float64) / 255.0 * (hi - lo)).astype(np.float32)

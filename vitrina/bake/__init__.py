@@ -24,7 +24,7 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     from vitrina.train.checkpoint import load_field
 
     field, occupancy, extra = load_field(run)
-    note_view_dependent(field, log)
+    note_view_dependent(field, log, kept=config.view_dependent)
     start = time.perf_counter()
     result = bake(field, config, occupancy, background=asset_background(extra, log), log=log)
     write_asset(out, result.asset)

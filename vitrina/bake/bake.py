@@ -15,11 +15,11 @@ import torch
 
 from vitrina.asset import Asset, QuantizedLevel, StaticObject
 from vitrina.bake.config import BakeConfig
-from vitrina.bake.sampling import candidate_bricks, probe_occupancy, sample_bricks
+from vitrina.bake.sampling import candidate_bricks, has_view_dependence, probe_occupancy, sample_bricks
 from vitrina.cameras import Cameras
 from vitrina.fields.grid import GridField
 from vitrina.player import PlayerScene, RenderConfig, SparseLevel, orbit_cameras
-from vitrina.quantize import quantize_density, quantize_rgb
+from vitrina.quantize import VIEW_COEFFICIENTS, quantize_density, quantize_rgb, quantize_view
 from vitrina.render import OccupancyGrid, render_rays
 from vitrina.render.fused import render_rays_fused
 
@@ -34,13 +34,18 @@ def asset_background(extra: dict, log=print) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
 
 
-def note_view_dependent(grid, log=print) -> None:
-    """Say so when ``grid`` (a :class:`GridField`) has view-dependent colour: the asset and its viewers
-    have one colour per voxel, so only its diffuse part is baked."""
-    if grid.config.sh_degree > 0:
-        log("  note: this field's colour is view-dependent (--sh-degree 1); the asset keeps only its diffuse "
-            "part, which can look far worse than the field (DTU-20: 13 dB vs 24); for an asset, train with "
-            "--sh-degree 0")
+def note_view_dependent(grid, log=print, kept: bool = True) -> None:
+    """Say what happens to the view-dependent colour of ``grid`` (a :class:`GridField`), if it has any:
+    baked (``kept``: 9 more bytes a voxel), or only its diffuse part (an asset with a moving product,
+    whose viewers keep one colour per voxel)."""
+    if grid.config.sh_degree == 0:
+        return
+    if kept:
+        log("  view-dependent colour (--sh-degree 1): baked, 9 more bytes a voxel")
+    else:
+        log("  note: this field's colour is view-dependent (--sh-degree 1), but an asset with a moving product "
+            "keeps one colour per voxel: only its diffuse part is baked, which can look far worse than the field "
+            "(DTU-20: 13 dB vs 24); train the static scene with --sh-degree 0")
 
 
 @dataclass
@@ -80,10 +85,13 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return 10 * math.log10(1.0 / max(mse, 1e-12))
 
 
-def _sparse(vs, origin, dims, b, bricks, mask: np.ndarray, rgba: np.ndarray) -> SparseLevel:
+def _sparse(vs, origin, dims, b, bricks, mask: np.ndarray, values: np.ndarray) -> SparseLevel:
+    """A level from the bricks at ``mask`` and their ``values: (N, B^3, 4 or 13)`` (rgba, then the
+    view vectors if any), in raster order."""
     ind = np.full(bricks, -1, np.int32)
     ind[mask] = np.arange(int(mask.sum()), dtype=np.int32)
-    return SparseLevel(vs, origin, dims, b, ind, rgba)
+    view = np.ascontiguousarray(values[..., 4:]) if values.shape[-1] > 4 else None
+    return SparseLevel(vs, origin, dims, b, ind, np.ascontiguousarray(values[..., :4]), view)
 
 
 class CheckViews:
@@ -138,8 +146,11 @@ def error_control(field, views: CheckViews, level: SparseLevel, config: BakeConf
         log(f"  bake error control: {len(positions)} bricks below {config.psnr_target:g} dB, "
             f"re-sampling with Ns={config.adaptive_samples}")
         ids = level.indirection[tuple(positions.T)]
-        level.rgba[ids] = sample_bricks(field, level.origin, level.voxel_size, b, positions,
-                                        config.adaptive_samples, rng, config.chunk_points)
+        values = sample_bricks(field, level.origin, level.voxel_size, b, positions, config.adaptive_samples, rng,
+                               config.chunk_points, view=level.view is not None)
+        level.rgba[ids] = values[..., :4]
+        if level.view is not None:
+            level.view[ids] = values[..., 4:]
         after = views.psnr(views.render(level), views.refs)
         report.update(bricks_resampled=int(len(positions)), psnr_after=round(after, 2))
     return report
@@ -185,15 +196,21 @@ def prune(level: SparseLevel, threshold: float) -> SparseLevel:
     mask = np.zeros(level.bricks, bool)
     mask[level.indirection >= 0] = keep[level.indirection[level.indirection >= 0]]
     order = level.indirection[mask]  # bricks in raster order, as _sparse numbers them
-    return _sparse(level.voxel_size, level.origin, level.dims, level.brick_size, level.bricks, mask, rgba[order])
+    values = rgba[order] if level.view is None else np.concatenate([rgba[order], level.view[order]], -1)
+    return _sparse(level.voxel_size, level.origin, level.dims, level.brick_size, level.bricks, mask, values)
 
 
 def quantize_level(level: SparseLevel, bits, gamma: float) -> QuantizedLevel:
     b, n = level.brick_size, level.rgba.shape[0]
     rgb, (rlo, rhi) = quantize_rgb(level.rgba[..., :3], bits)
     dens, (dlo, dhi) = quantize_density(level.rgba[..., 3], gamma)
+    view, vlo, vhi = None, (), ()
+    if level.view is not None:
+        view, (vlo, vhi) = quantize_view(level.view)
+        view = view.reshape(n, b, b, b, VIEW_COEFFICIENTS)
     return QuantizedLevel(level.voxel_size, tuple(level.origin.tolist()), level.dims, b, level.indirection,
-                          rgb.reshape(n, b, b, b), dens.reshape(n, b, b, b), tuple(bits), rlo, rhi, gamma, dlo, dhi)
+                          rgb.reshape(n, b, b, b), dens.reshape(n, b, b, b), tuple(bits), rlo, rhi, gamma, dlo, dhi,
+                          view, vlo, vhi)
 
 
 def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | None = None,
@@ -202,6 +219,7 @@ def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | No
 
     ``occupancy`` (the run's, if it has one) says where the field can be non-empty; without it the
     field is probed. Returns the asset and the intermediate levels (for measuring each step's cost).
+    A grid field with view-dependent colour keeps it (``config.view_dependent``).
     """
     rng = np.random.default_rng(config.seed)
     box = np.asarray(field.box.numpy(), np.float64)
@@ -214,12 +232,13 @@ def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | No
         occupancy = probe_occupancy(field, origin0, vs0, bricks0, b)
         timings["probe_s"] = round(time.perf_counter() - t0, 2)
     level_reports = []
+    view = config.view_dependent and has_view_dependence(field)
     for k in range(config.levels):
         t = time.perf_counter()
         vs, origin, dims, bricks = level_grid(box, config.resolution, k, b)
         mask = candidate_bricks(occupancy, origin, vs, bricks, b)
-        rgba = sample_bricks(field, origin, vs, b, np.argwhere(mask), config.samples, rng, config.chunk_points)
-        raw.append(_sparse(vs, origin, dims, b, bricks, mask, rgba))
+        values = sample_bricks(field, origin, vs, b, np.argwhere(mask), config.samples, rng, config.chunk_points, view)
+        raw.append(_sparse(vs, origin, dims, b, bricks, mask, values))
         log(f"  level {k}: {dims[0]}x{dims[1]}x{dims[2]} voxels of {vs:.4g}, {int(mask.sum())} of "
             f"{int(np.prod(bricks))} bricks sampled (Ns={config.samples}), {time.perf_counter() - t:.1f} s")
         level_reports.append({"level": k, "voxel_size": vs, "dims": list(dims), "bricks_total": int(np.prod(bricks)),

@@ -8,6 +8,7 @@ displacement grid lookup two trilinear reads (16 values) and a lerp (bench/dynam
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -123,7 +124,7 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 
     from vitrina.train.dynamic import load_dynamic
 
     placed, extra = load_dynamic(run)
-    note_view_dependent(placed.field.canonical, log)
+    note_view_dependent(placed.field.canonical, log, kept=False)
     asset, report = bake_dynamic(placed.field, config, placed.occupancy, asset_background(extra, log), keyframes, log=log)
     write_asset(out, asset)
     report = dict(report)
@@ -142,9 +143,10 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int =
         log(f"  note: the asset composites densities additively; the composition's fixed blend {blend} is not baked")
     background = asset_background(extra, log)
     for grid in (static.field, dynamic.field.canonical):
-        note_view_dependent(grid, log)
+        note_view_dependent(grid, log, kept=False)
     log("  static scene")
-    result = bake(static.field, config, static.occupancy, background=background, log=log)
+    # the viewers draw view-dependent colour in assets without moving objects only
+    result = bake(static.field, replace(config, view_dependent=False), static.occupancy, background=background, log=log)
     transform = np.eye(4)
     transform[:3, :3] = dynamic.scale * dynamic.rotation.numpy().astype(np.float64)
     transform[:3, 3] = dynamic.translation.numpy()

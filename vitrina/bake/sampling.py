@@ -14,8 +14,11 @@ import torch
 import torch.nn.functional as F
 from numba import njit, prange
 
-from vitrina.fields.grid import GridField
+from vitrina.fields.grid import SH_C0, SH_C1, GridField
 from vitrina.render import OccupancyGrid
+
+
+SH_RATIO = SH_C1 / SH_C0
 
 
 def halton(n: int) -> np.ndarray:
@@ -77,11 +80,20 @@ def candidate_bricks(occupancy: OccupancyGrid, origin: np.ndarray, voxel_size: f
     return out
 
 
+def has_view_dependence(field) -> bool:
+    """Whether ``field`` is a grid field with view-dependent colour (degree-1 spherical harmonics)."""
+    return isinstance(field, GridField) and field.config.sh_degree == 1
+
+
 def sample_bricks(field, origin: np.ndarray, voxel_size: float, brick_size: int, positions: np.ndarray,
-                  samples: int, rng: np.random.Generator, chunk_points: int = 1 << 21) -> np.ndarray:
+                  samples: int, rng: np.random.Generator, chunk_points: int = 1 << 21,
+                  view: bool = False) -> np.ndarray:
     """Voxel values of the bricks at integer ``positions: (M, 3)``: ``(M, B^3, 4)`` float32 holding the
     mean RGB (diffuse colour, in [0, 1]) and mean density (per scene unit) of ``samples`` points per
     voxel: a Halton set, shifted per voxel by a random offset modulo 1 (stratified and jittered).
+    With ``view`` (a field with :func:`has_view_dependence`) ``(M, B^3, 13)``: also the mean of each
+    colour channel's view-dependence vector a_c (world x, y, z; logit units), so that the field's
+    colour along unit direction d is ``sigmoid(logit(diffuse_c) + a_c . d)`` (exact at a point).
 
     A :class:`~vitrina.fields.grid.GridField` is read by a Numba kernel (same values as its
     ``query_*`` methods, ~20x faster here); any other field through ``query_density``/``query_rgb``.
@@ -89,7 +101,9 @@ def sample_bricks(field, origin: np.ndarray, voxel_size: float, brick_size: int,
     b = brick_size
     local = np.stack(np.meshgrid(*[np.arange(b)] * 3, indexing="ij"), -1).reshape(-1, 3)  # x-major
     base = halton(samples)
-    out = np.empty((len(positions), b ** 3, 4), np.float32)
+    if view and not has_view_dependence(field):
+        raise ValueError("view=True needs a grid field with sh_degree 1")
+    out = np.empty((len(positions), b ** 3, 13 if view else 4), np.float32)
     per = max(chunk_points // (b ** 3 * samples), 1)
     grid = isinstance(field, GridField)
     for a in range(0, len(positions), per):
@@ -98,7 +112,7 @@ def sample_bricks(field, origin: np.ndarray, voxel_size: float, brick_size: int,
         shift = rng.random((len(pos), b ** 3, 3))
         if grid:
             out[a:a + per] = _grid_means(field, corner.reshape(-1, 3), shift.reshape(-1, 3), base,
-                                         voxel_size).reshape(len(pos), b ** 3, 4)
+                                         voxel_size, view).reshape(len(pos), b ** 3, -1)
         else:
             out[a:a + per] = _query_means(field, corner, shift, base, voxel_size)
     return out
@@ -116,13 +130,13 @@ def _query_means(field, corner: np.ndarray, shift: np.ndarray, base: np.ndarray,
 
 
 def _grid_means(field: GridField, corner: np.ndarray, shift: np.ndarray, base: np.ndarray,
-                voxel_size: float) -> np.ndarray:
+                voxel_size: float, view: bool = False) -> np.ndarray:
     box = field.box.numpy().astype(np.float64)
     ncoef = (field.config.sh_degree + 1) ** 2  # the diffuse (DC) coefficient of channel c is column c * ncoef
-    out = np.empty((len(corner), 4), np.float32)
+    out = np.empty((len(corner), 13 if view else 4), np.float32)
     _grid_kernel(corner, shift, base, voxel_size, field.density.detach().numpy().reshape(-1),
                  field.colour.detach().numpy(), field.resolution, ncoef, box[0], box[1] - box[0],
-                 float(field.config.density_shift), out)
+                 float(field.config.density_shift), view, out)
     return out
 
 
@@ -137,12 +151,15 @@ def _grid_coord(c, base, shift, vs, lo, size, r):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize, shift_sigma, out):
+def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize, shift_sigma, view, out):
     """Per voxel: mean over the jittered points of softplus(trilinear density + shift) and of
-    sigmoid(trilinear DC colour), exactly as GridField.query_density / query_rgb(dirs=None)."""
+    sigmoid(trilinear DC colour), exactly as GridField.query_density / query_rgb(dirs=None); with
+    ``view``, also the mean view vectors a_c: the field's logit is DC + SH_C1 / SH_C0 * (-k1 y + k2 z - k3 x)
+    (fields.grid.sh_to_rgb), so a_c = SH_C1 / SH_C0 * (-k3, -k1, k2)."""
     ns = base.shape[0]
     for v in prange(corner.shape[0]):
         acc_s, acc_r, acc_g, acc_b = 0.0, 0.0, 0.0, 0.0
+        acc_v = np.zeros(9)
         for s in range(ns):
             ix, fx = _grid_coord(corner[v, 0], base[s, 0], shift[v, 0], vs, bmin[0], bsize[0], r)
             iy, fy = _grid_coord(corner[v, 1], base[s, 1], shift[v, 1], vs, bmin[1], bsize[1], r)
@@ -159,6 +176,11 @@ def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize
                         cr += w * colour[flat, 0]
                         cg += w * colour[flat, ncoef]
                         cb += w * colour[flat, 2 * ncoef]
+                        if view:
+                            for ch in range(3):
+                                acc_v[3 * ch] -= w * SH_RATIO * colour[flat, 4 * ch + 3]
+                                acc_v[3 * ch + 1] -= w * SH_RATIO * colour[flat, 4 * ch + 1]
+                                acc_v[3 * ch + 2] += w * SH_RATIO * colour[flat, 4 * ch + 2]
             x = sigma + shift_sigma
             acc_s += x if x > 20.0 else math.log1p(math.exp(x))
             acc_r += 1.0 / (1.0 + math.exp(-cr))
@@ -168,3 +190,6 @@ def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize
         out[v, 1] = acc_g / ns
         out[v, 2] = acc_b / ns
         out[v, 3] = acc_s / ns
+        if view:
+            for j in range(9):
+                out[v, 4 + j] = acc_v[j] / ns

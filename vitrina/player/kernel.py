@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 MACRO = 4  # bricks per macro cell and axis
+VIEW_EPS = 1e-3  # view-dependent colour: the diffuse colour is clamped to [eps, 1 - eps] before its logit
 
 
 @njit(inline="always", fastmath=True, cache=True)
@@ -102,10 +103,23 @@ def _axis(g, n, shift):
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool):
-    """Trilinear (density, r, g, b, any corner exists) of level k at a world point. Missing bricks
-    read density 0; colour weights are renormalised over the corners that exist, so a stored brick
-    next to an empty one shows no dark fringe."""
+def _logit(c):
+    c = min(max(c, VIEW_EPS), 1.0 - VIEW_EPS)
+    return math.log(c / (1.0 - c))
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _view_colour(c, offset):
+    """Diffuse ``c`` in [0, 1] seen with logit ``offset`` (a_c . d): sigmoid(logit(c) + offset)."""
+    return 1.0 / (1.0 + math.exp(-(_logit(c) + offset)))
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view, has_view, dx, dy, dz):
+    """Trilinear (density, r, g, b, any corner exists) of level k at a world point, seen along the unit
+    direction d. Missing bricks read density 0; colour weights are renormalised over the corners that
+    exist, so a stored brick next to an empty one shows no dark fringe. With ``has_view`` the colour is
+    view-dependent: ``sigmoid(logit(rgb) + a . d)``, a interpolated with the colour's weights."""
     sh = bshift[k]
     b = 1 << sh
     nby, nbz = bdims[k, 1], bdims[k, 2]
@@ -119,6 +133,7 @@ def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool):
             return 0.0, 0.0, 0.0, 0.0, False
         v = (((brick << sh) + lx0) << (2 * sh)) + (ly0 << sh) + lz0
         sigma, r, g, bl = 0.0, 0.0, 0.0, 0.0
+        vr, vg, vb = 0.0, 0.0, 0.0
         for a in range(2):
             wa = fx if a else 1.0 - fx
             for c in range(2):
@@ -130,8 +145,15 @@ def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool):
                     r += w * pool[i, 0]
                     g += w * pool[i, 1]
                     bl += w * pool[i, 2]
+                    if has_view:
+                        vr += w * (view[i, 0] * dx + view[i, 1] * dy + view[i, 2] * dz)
+                        vg += w * (view[i, 3] * dx + view[i, 4] * dy + view[i, 5] * dz)
+                        vb += w * (view[i, 6] * dx + view[i, 7] * dy + view[i, 8] * dz)
+        if has_view:
+            r, g, bl = _view_colour(r, vr), _view_colour(g, vg), _view_colour(bl, vb)
         return sigma, r, g, bl, True
     sigma, r, g, bl, wsum = 0.0, 0.0, 0.0, 0.0, 0.0
+    vr, vg, vb = 0.0, 0.0, 0.0
     for a in range(2):
         bx, lx, wa = (bx1, lx1, fx) if a else (bx0, lx0, 1.0 - fx)
         if bx < 0:
@@ -154,14 +176,22 @@ def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool):
                 r += w * pool[v, 0]
                 g += w * pool[v, 1]
                 bl += w * pool[v, 2]
+                if has_view:
+                    vr += w * (view[v, 0] * dx + view[v, 1] * dy + view[v, 2] * dz)
+                    vg += w * (view[v, 3] * dx + view[v, 4] * dy + view[v, 5] * dz)
+                    vb += w * (view[v, 6] * dx + view[v, 7] * dy + view[v, 8] * dz)
                 wsum += w
     if wsum <= 1e-12:
         return 0.0, 0.0, 0.0, 0.0, False
-    return sigma, r / wsum, g / wsum, bl / wsum, True
+    r, g, bl = r / wsum, g / wsum, bl / wsum
+    if has_view:
+        r, g, bl = _view_colour(r, vr / wsum), _view_colour(g, vg / wsum), _view_colour(bl, vb / wsum)
+    return sigma, r, g, bl, True
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_off, ind, pool, sdims, cell,
+def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_off, ind, pool, view, has_view,
+          sdims, cell,
           skip_off, skip, mdims, mac_off, macro, bands, step, early_stop, use_skip, use_lod, bg, out, count):
     """Render one pinhole camera (OpenGL c2w ``(3, 4)``) into ``out: (H*W, 5)`` = rgb, depth (expected
     distance), opacity, and ``count: (H*W,)`` samples evaluated per ray."""
@@ -211,10 +241,11 @@ def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_o
                     continue
                 occupied_until = t_exit
             samples += 1
-            sigma, cr, cg, cb, valid = _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool)
+            sigma, cr, cg, cb, valid = _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view,
+                                               has_view, dx, dy, dz)
             if w < 1.0:  # inside a band: blend with the next coarser level (eq. 10)
                 sigma2, cr2, cg2, cb2, valid2 = _sample(k + 1, px, py, pz, org, vs, bdims, bshift, ind_off, ind,
-                                                        pool)
+                                                        pool, view, has_view, dx, dy, dz)
                 sigma = w * sigma + (1.0 - w) * sigma2
                 if valid and valid2:
                     cr, cg, cb = w * cr + (1.0 - w) * cr2, w * cg + (1.0 - w) * cg2, w * cb + (1.0 - w) * cb2

@@ -10,7 +10,7 @@ from vitrina.asset import Asset, QuantizedLevel
 from vitrina.cameras import Cameras
 from vitrina.errors import VitrinaError
 from vitrina.player.kernel import MACRO, march
-from vitrina.quantize import dequantize_density, dequantize_rgb
+from vitrina.quantize import VIEW_COEFFICIENTS, dequantize_density, dequantize_rgb, dequantize_view
 
 
 @dataclass
@@ -18,7 +18,8 @@ class SparseLevel:
     """One LOD level in float form. Voxel (i, j, k) covers ``origin + [i, i+1) * voxel_size``.
 
     ``indirection: (BX, BY, BZ)`` int32 brick id or -1; ``rgba: (N, B^3, 4)`` float32, colour in [0, 1]
-    and density per scene unit, brick voxels x-major.
+    and density per scene unit, brick voxels x-major; ``view: (N, B^3, 9)`` float32 or None: per channel
+    c the 3-vector a_c of view-dependent colour ``sigmoid(logit(rgb_c) + a_c . d)`` (d: unit ray direction).
     """
 
     voxel_size: float
@@ -27,6 +28,7 @@ class SparseLevel:
     brick_size: int
     indirection: np.ndarray
     rgba: np.ndarray
+    view: np.ndarray | None = None
 
     @property
     def bricks(self) -> tuple[int, int, int]:
@@ -38,8 +40,10 @@ def dequantize_level(q: QuantizedLevel) -> SparseLevel:
     rgba[..., :3] = dequantize_rgb(q.rgb.reshape(q.brick_count, -1), q.rgb_bits, q.rgb_min, q.rgb_max)
     rgba[..., 3] = dequantize_density(q.density.reshape(q.brick_count, -1), q.density_gamma, q.density_min,
                                       q.density_max)
+    view = None if q.view is None else dequantize_view(q.view.reshape(q.brick_count, -1, VIEW_COEFFICIENTS),
+                                                       q.view_min, q.view_max)
     return SparseLevel(q.voxel_size, np.asarray(q.origin, np.float64), tuple(q.dims), q.brick_size,
-                       np.array(q.indirection, np.int32), rgba)
+                       np.array(q.indirection, np.int32), rgba, view)
 
 
 def skip_cell(level: SparseLevel, k: int) -> int:
@@ -105,6 +109,12 @@ class PlayerScene:
         skips = [skip_grid(lv, c) for lv, c in zip(levels, cells)]
         macros = [macro_grid(s) for s in skips]
         self.pool = np.ascontiguousarray(np.concatenate([lv.rgba.reshape(-1, 4) for lv in levels]), np.float32)
+        # view-dependent colour: one row per pool voxel (zeros for a level without), or a dummy row
+        self.has_view = any(lv.view is not None for lv in levels)
+        self.view = np.ascontiguousarray(np.concatenate(
+            [(lv.view if lv.view is not None else np.zeros(lv.rgba.shape[:2] + (VIEW_COEFFICIENTS,))).reshape(
+                -1, VIEW_COEFFICIENTS) for lv in levels]) if self.has_view else np.zeros((1, VIEW_COEFFICIENTS)),
+            np.float32)
         self.ind = np.concatenate([np.where(lv.indirection >= 0, lv.indirection + off, -1).ravel()
                                    for lv, off in zip(levels, offsets)]).astype(np.int64)
         self.skip = np.concatenate([s.ravel() for s in skips])
@@ -139,7 +149,7 @@ class PlayerScene:
         start = time.perf_counter()
         march(np.ascontiguousarray(cameras.c2w[i, :3], np.float64), float(cameras.fx[i]), float(cameras.fy[i]),
               float(cameras.cx[i]), float(cameras.cy[i]), w, h, self.box, self.org, self.vs, self.bdims,
-              self.bshift, self.ind_off, self.ind, self.pool, self.sdims, self.cell, self.skip_off, self.skip,
+              self.bshift, self.ind_off, self.ind, self.pool, self.view, self.has_view, self.sdims, self.cell, self.skip_off, self.skip,
               self.mdims, self.mac_off, self.macro,
               self.bands, float(config.step_ratio * self.vs[0]), float(config.early_stop), bool(config.skip),
               bool(config.lod) and len(self.bands) > 0, bg, out, count)

@@ -14,6 +14,7 @@ export const MAX_DYNAMIC = 4; // dynamic objects drawn at once (the shader's uni
 export const MAX_SLOTS = 16; // static levels + the canonical levels the dynamic objects read (ditto)
 const MAX_KEYFRAMES = 256;
 const MAX_DEFORMATION_DIM = 256;
+const MAX_VIEW = 1e3; // |view-dependence coefficient| bound, as vitrina/asset.py
 
 export class AssetError extends Error {}
 
@@ -77,11 +78,20 @@ function level(d, bin, views, box, where, boxName = 'the scene box') {
   const voxels = brickCount * brickSize ** 3;
   const indirection = view(bin, views, d.indirection, Int32Array, nBricks, `${where}.indirection`);
   for (const b of indirection) check(b >= -1 && b < brickCount, `${where}.indirection points outside the pool`);
+  // optional view-dependent colour: 9 uint8 coefficients a voxel, each min + q / 255 * (max - min)
+  let viewCodes = null, viewMin = null, viewMax = null;
+  if ('view' in d) {
+    viewMin = vec(d.view_min, 9, `${where}.view_min`);
+    viewMax = vec(d.view_max, 9, `${where}.view_max`);
+    check(viewMin.every((v, i) => Math.abs(v) <= MAX_VIEW && Math.abs(viewMax[i]) <= MAX_VIEW && v <= viewMax[i]),
+          `${where}: a view_min exceeds its view_max, or one is outside [-${MAX_VIEW}, ${MAX_VIEW}]`);
+    viewCodes = view(bin, views, d.view, Uint8Array, voxels * 9, `${where}.view`);
+  }
   return {
     voxelSize, origin, dims, brickSize, bricks, brickCount, indirection,
     rgb: view(bin, views, d.rgb, Uint16Array, voxels, `${where}.rgb`),
     density: view(bin, views, d.density, Uint8Array, voxels, `${where}.density`),
-    rgbBits, rgbMin, rgbMax, gamma, densityMin, densityMax,
+    rgbBits, rgbMin, rgbMax, gamma, densityMin, densityMax, viewCodes, viewMin, viewMax,
   };
 }
 
@@ -118,6 +128,7 @@ function dynamicObject(o, bin, views, where) {
   check(typeof o.name === 'string', `${where}.name must be a string`);
   const box = boxOf(o.box, `${where}.box`);
   const { levels, bands } = levelsOf(o, bin, views, box, where);
+  check(levels.every((lv) => lv.viewCodes === null), `${where}: a dynamic object's levels cannot have view-dependent colour`);
   const transform = vec(o.transform, 16, `${where}.transform`);
   // the player maps world samples into the object by the inverse transform and divides density by
   // the scale; a projective last row or a mirroring (det <= 0) has no meaning there
@@ -238,5 +249,7 @@ export function parseAsset(buffer) {
       skipped.push(`${obj.name} (dynamic: this viewer draws ${MAX_DYNAMIC} objects and ${MAX_SLOTS} levels in all)`);
     }
   }
+  check(!(dynamicJson.length && levels.some((lv) => lv.viewCodes !== null)),
+        'view-dependent colour and dynamic objects in one asset: not supported (re-bake)');
   return { box, background, levels, bands, dynamic, skipped };
 }

@@ -56,6 +56,14 @@ uniform highp sampler2D uDensity;  // R32F, 256 x slots
 uniform usampler2D uDynamicPool;
 uniform int uSlotCount;
 uniform usampler2D uAllocated;  // per dynamic slot: 1 where the brick holds dynamic density (PASS_ALLOCATE)
+// View-dependent colour (docs/asset-format.md, "View-dependent colour"; only in assets without dynamic
+// objects): per voxel of the pool's atlas the 9 coefficient codes, bytes 0-3 in .x, 4-7 in .y, 8 in .z;
+// coefficient 3c + j of level k decodes as uViewMin[3k + c][j] + code / 255 * uViewSpan[3k + c][j]
+uniform bool uHasView;
+uniform usampler3D uView;
+uniform vec3 uViewMin[MAX_LEVELS * 3];
+uniform vec3 uViewSpan[MAX_LEVELS * 3];
+const float VIEW_EPS = 1e-3;  // the diffuse colour is clamped to [eps, 1 - eps] before its logit
 
 struct Reading {
   float sigma;
@@ -96,14 +104,31 @@ ivec2 tableAt(int i) {
 // texture may not be read where it is drawn into, so that branch is compiled out there).
 // (No all-corners-in-one-brick shortcut as in the player: in SwiftShader's SIMD lanes a branch taken
 // by some fragments of a quad costs both paths, and measured twice as slow.)
-Reading sampleSlot(int k, vec3 p) {
+// With uHasView the colour is seen along the unit ray direction `dir`: sigmoid(logit(rgb) + a . dir),
+// a (per channel) interpolated with the colour's weights.
+vec3 viewLogit(int brick, ivec3 local, int k, vec3 dir) {
+  ivec3 atlas = ivec3(brick % uAtlas.x, (brick / uAtlas.x) % uAtlas.y, brick / (uAtlas.x * uAtlas.y));
+  uvec3 words = texelFetch(uView, (atlas << uBrickShift) + local, 0).xyz;
+  vec3 code[3];
+  code[0] = vec3(uvec3(words.x, words.x >> 8, words.x >> 16) & 255u);
+  code[1] = vec3(uvec3(words.x >> 24, words.y, words.y >> 8) & 255u);
+  code[2] = vec3(uvec3(words.y >> 16, words.y >> 24, words.z) & 255u);
+  vec3 logit;
+  for (int c = 0; c < 3; ++c) {
+    vec3 a = uViewMin[3 * k + c] + code[c] / 255.0 * uViewSpan[3 * k + c];
+    logit[c] = dot(a, dir);
+  }
+  return logit;
+}
+
+Reading sampleSlot(int k, vec3 p, vec3 dir) {
   vec3 g = (p - uOrigin[k]) / uVoxel[k] - 0.5;
   ivec3 i0 = ivec3(floor(g));
   vec3 f = g - vec3(i0);
   ivec3 size = uBricks[k] << uBrickShift;
   int mask = (1 << uBrickShift) - 1;
   float sigma = 0.0, wsum = 0.0;
-  vec3 rgb = vec3(0.0);
+  vec3 rgb = vec3(0.0), view = vec3(0.0);
   for (int c = 0; c < 8; ++c) {
     ivec3 o = ivec3(c >> 2, (c >> 1) & 1, c & 1);
     ivec3 i = i0 + o;
@@ -111,7 +136,7 @@ Reading sampleSlot(int k, vec3 p) {
     ivec2 brick = brickAt(k, i >> uBrickShift);
     ivec3 local = i & mask;
     float s;
-    vec3 colour;
+    vec3 colour, logit = vec3(0.0);
 #if !defined(PASS_RESAMPLE)
     if (brick.y >= 0) {
       // a brick a dynamic region reaches: the merged voxel of this time; without a static brick it
@@ -128,15 +153,22 @@ Reading sampleSlot(int k, vec3 p) {
       uvec2 v = voxelAt(brick.x, local);
       s = decodeDensity(v.g, k);
       colour = decodeRgb(v.r, k);
+      if (uHasView) logit = viewLogit(brick.x, local, k, dir);
     }
     vec3 wv = mix(1.0 - f, f, vec3(o));
     float w = wv.x * wv.y * wv.z;
     sigma += w * s;
     rgb += w * colour;
+    view += w * logit;
     wsum += w;
   }
   if (wsum <= 1e-12) return Reading(0.0, vec3(0.0), false);
-  return Reading(sigma, rgb / wsum, true);
+  rgb /= wsum;
+  if (uHasView) {
+    vec3 c = clamp(rgb, VIEW_EPS, 1.0 - VIEW_EPS);
+    rgb = 1.0 / (1.0 + exp(-(log(c / (1.0 - c)) + view / wsum)));
+  }
+  return Reading(sigma, rgb, true);
 }
 #endif
 
@@ -264,9 +296,9 @@ void main() {
       occupiedUntil = exitT;
     }
     ++samples;
-    Reading r = sampleSlot(k, p);
+    Reading r = sampleSlot(k, p, dir);
     if (w < 1.0) {  // inside a band: blend with the next coarser level (eq. 10)
-      Reading r2 = sampleSlot(k + 1, p);
+      Reading r2 = sampleSlot(k + 1, p, dir);
       r.sigma = w * r.sigma + (1.0 - w) * r2.sigma;
       if (r.valid && r2.valid) r.rgb = mix(r2.rgb, r.rgb, w);
       else if (r2.valid) r.rgb = r2.rgb;
@@ -372,7 +404,7 @@ void main() {
       vec3 o = (uWorldToObject[j] * vec4(centre, 1.0)).xyz;
       if (!inRegion(j, o)) continue;
       // static level k reads the object's canonical level min(k, count - 1)
-      Reading d = sampleSlot(uCanonical[j] + min(k, uCanonicalLevels[j] - 1), o + displacementAt(j, o));
+      Reading d = sampleSlot(uCanonical[j] + min(k, uCanonicalLevels[j] - 1), o + displacementAt(j, o), vec3(0.0));
       float sigmaD = d.sigma / uScale[j];  // per world unit
       vec3 rgbD = d.rgb * uGain[j];
       // one medium: densities add, colours weighted by density (the static colour where both are 0)

@@ -16,7 +16,7 @@ const MACRO = 4; // skip cells per macro cell and axis, as the player's MACRO
 const ROW = 2048; // texels per row of the 2D tables (the shader's ROW)
 // texture unit of every sampler, the same in each of the shader's passes
 const UNITS = { uPool: 0, uIndirection: 1, uSkip: 2, uMacro: 3, uDensity: 4, uDynamicPool: 5, uAllocated: 6,
-                uSlots: 7, uDisplacement: 8, uRegion: 9 };
+                uSlots: 7, uDisplacement: 8, uRegion: 9, uView: 10 };
 
 const FULLSCREEN_VS = `#version 300 es
 void main() {  // one triangle covering the viewport
@@ -247,6 +247,10 @@ export class Renderer {
     if (atlas.some((a) => a * B > limit)) throw new Error(`the asset's ${total} bricks do not fit this GPU's 3D textures (${limit}^3)`);
     const size = atlas.map((a) => a * B);
     const pool = new Uint16Array(size[0] * size[1] * size[2] * 2);
+    // view-dependent colour (static levels only: the reader refuses it beside dynamic objects): the 9
+    // codes of each voxel packed little-endian into the .x, .y, .z words of an RGBA32UI texel
+    const hasView = levels.some((lv) => lv.viewCodes !== null);
+    const viewPool = hasView ? new Uint32Array(size[0] * size[1] * size[2] * 4) : new Uint32Array(4);
     let first = 0;
     const firsts = slots.map((lv) => { const f = first; first += lv.brickCount; return f; });
     slots.forEach((lv, k) => {
@@ -258,6 +262,13 @@ export class Renderer {
           const texel = (((az + z) * size[1] + (ay + y)) * size[0] + (ax + x)) * 2;
           pool[texel] = lv.rgb[b * B3 + v];
           pool[texel + 1] = lv.density[b * B3 + v];
+          if (hasView && lv.viewCodes) {
+            const q = lv.viewCodes.subarray((b * B3 + v) * 9, (b * B3 + v) * 9 + 9);
+            const w = texel * 2;
+            viewPool[w] = (q[0] | (q[1] << 8) | (q[2] << 16) | (q[3] << 24)) >>> 0;
+            viewPool[w + 1] = (q[4] | (q[5] << 8) | (q[6] << 16) | (q[7] << 24)) >>> 0;
+            viewPool[w + 2] = q[8];
+          }
         }
       }
     });
@@ -305,6 +316,7 @@ export class Renderer {
     slotData.set(slotTable);
     this.textures = {
       uPool: texture(gl, gl.RG16UI, gl.RG_INTEGER, gl.UNSIGNED_SHORT, size, pool),
+      uView: texture(gl, gl.RGBA32UI, gl.RGBA_INTEGER, gl.UNSIGNED_INT, hasView ? size : [1, 1, 1], viewPool),
       uIndirection: texture(gl, gl.RG32I, gl.RG_INTEGER, gl.INT, indirection.size, rg),
       uSkip: texture(gl, gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, skip.size, skip.data),
       uMacro: texture(gl, gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, macro.size, macro.data),
@@ -329,6 +341,14 @@ export class Renderer {
       gl.uniform3fv(u.uRgbMin, pad(slots.map((lv) => lv.rgbMin), 3));
       gl.uniform3fv(u.uRgbMax, pad(slots.map((lv) => lv.rgbMax), 3));
       gl.uniform1i(u.uSlotCount, slotCount);
+      gl.uniform1i(u.uHasView, hasView ? 1 : 0);
+      if (hasView) {  // per level k and channel c: the (x, y, z) coefficients' minimum and span
+        const triples = (f) => levels.flatMap((lv) => [0, 1, 2].map((c) => [0, 1, 2].map((j) => f(lv, 3 * c + j))));
+        const min = triples((lv, i) => (lv.viewMin ? lv.viewMin[i] : 0));
+        const span = triples((lv, i) => (lv.viewMin ? lv.viewMax[i] - lv.viewMin[i] : 0));
+        gl.uniform3fv(u.uViewMin, pad(min, 3, MAX_LEVELS * 3));
+        gl.uniform3fv(u.uViewSpan, pad(span, 3, MAX_LEVELS * 3));
+      }
       return u;
     };
     let u = common(this.march);
