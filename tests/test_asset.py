@@ -77,7 +77,7 @@ def test_view_dependent_colour_round_trips_and_old_fields_stay_put(tmp_path):
     level = asset.static.levels[0]
     expected = np.asarray(level.view_min) + level.view[0].reshape(-1, 9) / 255.0 * (
         np.asarray(level.view_max) - np.asarray(level.view_min))
-    np.testing.assert_allclose(scene.view[:512], expected, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(scene.pool[:512, 4:], expected, rtol=1e-6, atol=1e-6)  # rgba, then 9
 
 
 def test_layout_header_chunks_and_alignment():

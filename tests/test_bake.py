@@ -231,3 +231,34 @@ def test_a_view_dependent_bake_renders_the_fields_highlights():
         scores[kept] = min(psnr(scene.render(cams, i, RenderConfig(lod=False, early_stop=1e-3))["rgb"],
                                 render_field(f, cams, i, step, None, (1, 1, 1), 1e-3)) for i in range(3))
     assert scores[True] >= 30.0 and scores[False] <= scores[True] - 8.0, scores
+
+
+def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp_path):
+    """The asset cannot carry a run's environment map: it stands in its mean over the training rays,
+    which is what the cameras saw (a sphere average would weigh unseen, untrained directions)."""
+    from vitrina.bake import asset_background
+    from vitrina.datasets import load
+    from vitrina.fields.background import EnvironmentMap
+    from vitrina.train import TrainConfig, Trainer
+    from vitrina.train.checkpoint import load_field
+    from vitrina.train.run import save_checkpoint
+
+    env = EnvironmentMap(8)
+    with torch.no_grad():
+        env.logits[:, :, :4] = -3.0  # the upper half (up = +z) dark, the lower half bright
+        env.logits[:, :, 4:] = 3.0
+    down = torch.nn.functional.normalize(torch.randn(5000, 3) * torch.tensor([1.0, 1.0, 0.1]) - torch.tensor([0, 0, 1.0]), dim=-1)
+    assert env.mean_seen(down).min() > 0.9 and env.mean_seen(-down).max() < 0.1
+
+    trainer = Trainer(load(data_dir / "dnerf_lego_tiny"), TrainConfig(max_steps=2, background="envmap",
+                                                                     envmap_height=8, init_from_points=False), log=lambda *_: None)
+    with torch.no_grad():
+        trainer.envmap.logits.copy_(env.logits)
+    save_checkpoint(tmp_path, trainer)
+    _, _, extra = load_field(tmp_path)
+    expected = env.mean_seen(trainer.rays.dirs)
+    torch.testing.assert_close(extra["background_seen"], expected)
+    messages = []
+    assert asset_background(extra, messages.append) == pytest.approx(tuple(expected.tolist()))
+    assert "mean over the training views' rays" in messages[0]
+    assert asset_background({"background": torch.ones(3), "envmap": None}, messages.append) == (1.0, 1.0, 1.0)

@@ -4,7 +4,8 @@ Colour: each channel is mapped linearly from its [min, max] over the stored voxe
 ``2^bits - 1`` levels (5-6-5 by default, 4-5-4 for the quest2 preset) and packed into one uint16
 as ``R << (g + b) | G << b | B``. Density: ``q = round((s^g - min^g) / (max^g - min^g) * 255)``
 with gamma ``g = 0.8``, so that low densities (the semi-transparent edges that decide silhouettes)
-get finer steps than the interior of opaque parts.
+get finer steps than the interior of opaque parts. View-dependent colour (optional): nine
+coefficients per voxel, each linear over its own range in 8 bits.
 """
 from __future__ import annotations
 

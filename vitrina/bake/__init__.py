@@ -14,7 +14,8 @@ from pathlib import Path
 from vitrina.bake.bake import BakeResult, asset_background, bake, note_view_dependent, psnr, render_field
 from vitrina.bake.config import PRESETS, BakeConfig, LodConfig, preset
 
-__all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "bake", "bake_run", "preset", "psnr", "render_field"]
+__all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "asset_background", "bake", "bake_run", "preset", "psnr",
+           "render_field"]
 
 
 def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:

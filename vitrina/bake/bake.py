@@ -27,9 +27,17 @@ MAX_HALVINGS = 12  # of the pruning threshold (a factor of 4096) before pruning 
 
 
 def asset_background(extra: dict, log=print) -> tuple[float, float, float]:
-    """The constant background an asset stores for a run's checkpoint ``extra``; an environment map is
-    not baked (said in the log)."""
+    """The constant background an asset stores for a run's checkpoint ``extra``. An environment map is
+    not baked: its mean over the training rays stands in for it (said in the log). Measured on DTU-20
+    (a dark room, its scene background white), in the object masks: asset 21.24 dB on white vs 22.59 on
+    that mean, the field with its map 23.98."""
+    seen = extra.get("background_seen")
     if extra.get("envmap") is not None:
+        if seen is not None:
+            colour = tuple(round(float(v), 3) for v in np.asarray(seen).reshape(3))
+            log(f"  note: the run's environment map is baked as one colour, its mean over the training views' rays "
+                f"{list(colour)}")
+            return tuple(float(v) for v in np.asarray(seen).reshape(3))
         log("  note: the run's environment map is not baked; the asset shows its constant background colour")
     return tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
 

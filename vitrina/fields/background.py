@@ -26,3 +26,11 @@ class EnvironmentMap(torch.nn.Module):
         coords = torch.stack([azimuth, elevation], -1).view(1, -1, 1, 2)
         rgb = F.grid_sample(self.logits, coords, mode="bilinear", padding_mode="border", align_corners=False)
         return torch.sigmoid(rgb.view(3, -1).T)
+
+    @torch.no_grad()
+    def mean_seen(self, dirs: torch.Tensor, rays: int = 1 << 16) -> torch.Tensor:
+        """The map's mean colour ``(3,)`` over (up to ``rays``, evenly spaced) ray directions ``dirs: (N, 3)``:
+        one colour for an asset that cannot carry the map. Over the training rays it is the map as the
+        cameras saw it (directions they never saw would pull a sphere average towards the untrained 0.5)."""
+        step = max(1, len(dirs) // rays)
+        return self(dirs[::step]).mean(0)

@@ -103,23 +103,20 @@ def _axis(g, n, shift):
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _logit(c):
-    c = min(max(c, VIEW_EPS), 1.0 - VIEW_EPS)
-    return math.log(c / (1.0 - c))
-
-
-@njit(inline="always", fastmath=True, cache=True)
 def _view_colour(c, offset):
-    """Diffuse ``c`` in [0, 1] seen with logit ``offset`` (a_c . d): sigmoid(logit(c) + offset)."""
-    return 1.0 / (1.0 + math.exp(-(_logit(c) + offset)))
+    """Diffuse ``c`` in [0, 1] seen with logit ``offset`` (a_c . d): sigmoid(logit(c) + offset), as
+    c / (c + (1 - c) e^-offset), one exp and no log (c clamped to [eps, 1 - eps] first)."""
+    c = min(max(c, VIEW_EPS), 1.0 - VIEW_EPS)
+    return c / (c + (1.0 - c) * math.exp(-offset))
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view, has_view, dx, dy, dz):
-    """Trilinear (density, r, g, b, any corner exists) of level k at a world point, seen along the unit
-    direction d. Missing bricks read density 0; colour weights are renormalised over the corners that
-    exist, so a stored brick next to an empty one shows no dark fringe. With ``has_view`` the colour is
-    view-dependent: ``sigmoid(logit(rgb) + a . d)``, a interpolated with the colour's weights."""
+def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, has_view, dx, dy, dz):
+    """Trilinear (density, r, g, b, the logit offsets a . d of r, g, b, any corner exists) of level k at a
+    world point seen along the unit direction d. Missing bricks read density 0; colour weights are
+    renormalised over the corners that exist, so a stored brick next to an empty one shows no dark
+    fringe. With ``has_view`` the offsets interpolate the view vectors a with the colour's weights (the
+    caller sees the colour as ``sigmoid(logit(rgb) + a . d)``, :func:`_view_colour`); else they are 0."""
     sh = bshift[k]
     b = 1 << sh
     nby, nbz = bdims[k, 1], bdims[k, 2]
@@ -130,7 +127,7 @@ def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view, has
         # all 8 corners in one brick (about 2/3 of samples at B = 8): one indirection read
         brick = ind[ind_off[k] + (bx0 * nby + by0) * nbz + bz0]
         if brick < 0:
-            return 0.0, 0.0, 0.0, 0.0, False
+            return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
         v = (((brick << sh) + lx0) << (2 * sh)) + (ly0 << sh) + lz0
         sigma, r, g, bl = 0.0, 0.0, 0.0, 0.0
         vr, vg, vb = 0.0, 0.0, 0.0
@@ -146,12 +143,10 @@ def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view, has
                     g += w * pool[i, 1]
                     bl += w * pool[i, 2]
                     if has_view:
-                        vr += w * (view[i, 0] * dx + view[i, 1] * dy + view[i, 2] * dz)
-                        vg += w * (view[i, 3] * dx + view[i, 4] * dy + view[i, 5] * dz)
-                        vb += w * (view[i, 6] * dx + view[i, 7] * dy + view[i, 8] * dz)
-        if has_view:
-            r, g, bl = _view_colour(r, vr), _view_colour(g, vg), _view_colour(bl, vb)
-        return sigma, r, g, bl, True
+                        vr += w * (pool[i, 4] * dx + pool[i, 5] * dy + pool[i, 6] * dz)
+                        vg += w * (pool[i, 7] * dx + pool[i, 8] * dy + pool[i, 9] * dz)
+                        vb += w * (pool[i, 10] * dx + pool[i, 11] * dy + pool[i, 12] * dz)
+        return sigma, r, g, bl, vr, vg, vb, True
     sigma, r, g, bl, wsum = 0.0, 0.0, 0.0, 0.0, 0.0
     vr, vg, vb = 0.0, 0.0, 0.0
     for a in range(2):
@@ -177,20 +172,17 @@ def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view, has
                 g += w * pool[v, 1]
                 bl += w * pool[v, 2]
                 if has_view:
-                    vr += w * (view[v, 0] * dx + view[v, 1] * dy + view[v, 2] * dz)
-                    vg += w * (view[v, 3] * dx + view[v, 4] * dy + view[v, 5] * dz)
-                    vb += w * (view[v, 6] * dx + view[v, 7] * dy + view[v, 8] * dz)
+                    vr += w * (pool[v, 4] * dx + pool[v, 5] * dy + pool[v, 6] * dz)
+                    vg += w * (pool[v, 7] * dx + pool[v, 8] * dy + pool[v, 9] * dz)
+                    vb += w * (pool[v, 10] * dx + pool[v, 11] * dy + pool[v, 12] * dz)
                 wsum += w
     if wsum <= 1e-12:
-        return 0.0, 0.0, 0.0, 0.0, False
-    r, g, bl = r / wsum, g / wsum, bl / wsum
-    if has_view:
-        r, g, bl = _view_colour(r, vr / wsum), _view_colour(g, vg / wsum), _view_colour(bl, vb / wsum)
-    return sigma, r, g, bl, True
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+    return sigma, r / wsum, g / wsum, bl / wsum, vr / wsum, vg / wsum, vb / wsum, True
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_off, ind, pool, view, has_view,
+def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_off, ind, pool, has_view,
           sdims, cell,
           skip_off, skip, mdims, mac_off, macro, bands, step, early_stop, use_skip, use_lod, bg, out, count):
     """Render one pinhole camera (OpenGL c2w ``(3, 4)``) into ``out: (H*W, 5)`` = rgb, depth (expected
@@ -241,16 +233,21 @@ def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_o
                     continue
                 occupied_until = t_exit
             samples += 1
-            sigma, cr, cg, cb, valid = _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, view,
-                                               has_view, dx, dy, dz)
+            sigma, cr, cg, cb, vr, vg, vb, valid = _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind,
+                                                           pool, has_view, dx, dy, dz)
             if w < 1.0:  # inside a band: blend with the next coarser level (eq. 10)
-                sigma2, cr2, cg2, cb2, valid2 = _sample(k + 1, px, py, pz, org, vs, bdims, bshift, ind_off, ind,
-                                                        pool, view, has_view, dx, dy, dz)
+                sigma2, cr2, cg2, cb2, vr2, vg2, vb2, valid2 = _sample(k + 1, px, py, pz, org, vs, bdims, bshift,
+                                                                       ind_off, ind, pool, has_view, dx, dy, dz)
                 sigma = w * sigma + (1.0 - w) * sigma2
+                if has_view and sigma > 0.0:  # each level's colour seen along the ray, then blended
+                    cr, cg, cb = _view_colour(cr, vr), _view_colour(cg, vg), _view_colour(cb, vb)
+                    cr2, cg2, cb2 = _view_colour(cr2, vr2), _view_colour(cg2, vg2), _view_colour(cb2, vb2)
                 if valid and valid2:
                     cr, cg, cb = w * cr + (1.0 - w) * cr2, w * cg + (1.0 - w) * cg2, w * cb + (1.0 - w) * cb2
                 elif valid2:
                     cr, cg, cb = cr2, cg2, cb2
+            elif has_view and sigma > 0.0:  # (colour is not used where the sample is empty)
+                cr, cg, cb = _view_colour(cr, vr), _view_colour(cg, vg), _view_colour(cb, vb)
             if sigma > 0.0:
                 alpha = 1.0 - math.exp(-sigma * step * stride)
                 weight = trans * alpha

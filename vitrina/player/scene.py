@@ -108,13 +108,13 @@ class PlayerScene:
         cells = [skip_cell(lv, k) for k, lv in enumerate(levels)]
         skips = [skip_grid(lv, c) for lv, c in zip(levels, cells)]
         macros = [macro_grid(s) for s in skips]
-        self.pool = np.ascontiguousarray(np.concatenate([lv.rgba.reshape(-1, 4) for lv in levels]), np.float32)
-        # view-dependent colour: one row per pool voxel (zeros for a level without), or a dummy row
+        # per pool voxel: r, g, b, density, then with view-dependent colour its 9 coefficients (zeros for
+        # a level without); one row per voxel, so a sample's reads stay on one or two cache lines
         self.has_view = any(lv.view is not None for lv in levels)
-        self.view = np.ascontiguousarray(np.concatenate(
-            [(lv.view if lv.view is not None else np.zeros(lv.rgba.shape[:2] + (VIEW_COEFFICIENTS,))).reshape(
-                -1, VIEW_COEFFICIENTS) for lv in levels]) if self.has_view else np.zeros((1, VIEW_COEFFICIENTS)),
-            np.float32)
+        rows = [lv.rgba.reshape(-1, 4) if not self.has_view else np.concatenate(
+            [lv.rgba, lv.view if lv.view is not None else np.zeros(lv.rgba.shape[:2] + (VIEW_COEFFICIENTS,))],
+            -1).reshape(-1, 4 + VIEW_COEFFICIENTS) for lv in levels]
+        self.pool = np.ascontiguousarray(np.concatenate(rows), np.float32)
         self.ind = np.concatenate([np.where(lv.indirection >= 0, lv.indirection + off, -1).ravel()
                                    for lv, off in zip(levels, offsets)]).astype(np.int64)
         self.skip = np.concatenate([s.ravel() for s in skips])
@@ -149,7 +149,7 @@ class PlayerScene:
         start = time.perf_counter()
         march(np.ascontiguousarray(cameras.c2w[i, :3], np.float64), float(cameras.fx[i]), float(cameras.fy[i]),
               float(cameras.cx[i]), float(cameras.cy[i]), w, h, self.box, self.org, self.vs, self.bdims,
-              self.bshift, self.ind_off, self.ind, self.pool, self.view, self.has_view, self.sdims, self.cell, self.skip_off, self.skip,
+              self.bshift, self.ind_off, self.ind, self.pool, self.has_view, self.sdims, self.cell, self.skip_off, self.skip,
               self.mdims, self.mac_off, self.macro,
               self.bands, float(config.step_ratio * self.vs[0]), float(config.early_stop), bool(config.skip),
               bool(config.lod) and len(self.bands) > 0, bg, out, count)

@@ -326,9 +326,10 @@ def train_dynamic(scene: Scene, config: DynamicTrainConfig, train_frames=None, l
 
 def save_dynamic_checkpoint(out: Path, trainer: DynamicTrainer) -> None:
     envmap = None if trainer.envmap is None else trainer.envmap.logits.detach().clone()
+    seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
     save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
                {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
-                "step_ratio": trainer.config.step_ratio, "early_stop": trainer.config.early_stop,
+                "background_seen": seen, "step_ratio": trainer.config.step_ratio, "early_stop": trainer.config.early_stop,
                 "dynamic": trainer.dynamic_state()})
     tmp = out / "checkpoints" / ".trainer.pt.tmp"
     torch.save(trainer.state_dict(), tmp)

@@ -151,9 +151,11 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
 
 def save_checkpoint(out: Path, trainer: Trainer) -> None:
     envmap = None if trainer.envmap is None else trainer.envmap.logits.detach().clone()
+    seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
     save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
                {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
-                "step_ratio": trainer.config.step_ratio, "early_stop": trainer.config.early_stop})
+                "background_seen": seen, "step_ratio": trainer.config.step_ratio,
+                "early_stop": trainer.config.early_stop})
     tmp = out / "checkpoints" / f".trainer.pt.tmp-{os.getpid()}"
     torch.save(trainer.state_dict(), tmp)
     os.replace(tmp, out / "checkpoints" / "trainer.pt")

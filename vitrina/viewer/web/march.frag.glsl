@@ -166,7 +166,7 @@ Reading sampleSlot(int k, vec3 p, vec3 dir) {
   rgb /= wsum;
   if (uHasView) {
     vec3 c = clamp(rgb, VIEW_EPS, 1.0 - VIEW_EPS);
-    rgb = 1.0 / (1.0 + exp(-(log(c / (1.0 - c)) + view / wsum)));
+    rgb = c / (c + (1.0 - c) * exp(-view / wsum));  // sigmoid(logit(c) + view), without the log
   }
   return Reading(sigma, rgb, true);
 }
