@@ -262,3 +262,31 @@ def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp
     assert asset_background(extra, messages.append) == pytest.approx(tuple(expected.tolist()))
     assert "mean over the training views' rays" in messages[0]
     assert asset_background({"background": torch.ones(3), "envmap": None}, messages.append) == (1.0, 1.0, 1.0)
+
+
+def test_a_runs_bake_checks_from_its_training_cameras(data_dir, tmp_path):
+    """bake_run looks from the capture's own cameras (check_views of them, resized to check_size with
+    their field of view), and from an orbit when the run's dataset is gone (said in the log)."""
+    import json
+
+    from vitrina.bake import bake_run
+    from vitrina.bake.bake import check_cameras
+    from vitrina.datasets import load
+    from vitrina.train import TrainConfig
+    from vitrina.train.run import train_run
+
+    run = tmp_path / "run"
+    train_run(data_dir / "dnerf_lego_tiny", run, TrainConfig(max_steps=20, rays_per_step=512), train_views="0:50:5",
+              max_renders=0, log=lambda *_: None)
+    cams = load(data_dir / "dnerf_lego_tiny").cameras[list(range(0, 50, 5))]
+    check = check_cameras(cams, 4, 48)
+    assert len(check) == 4 and set(check.width) == {48} and np.allclose(check.fx / check.width, cams.fx[0] / cams.width[0])
+    assert np.allclose(check.c2w, cams.c2w[[0, 3, 6, 9]])
+    messages = []
+    bake_run(run, tmp_path / "a.vitrina", BakeConfig(**FAST, levels=1), log=messages.append)
+    assert "bake checks: from the run's 10 training cameras" in "\n".join(messages)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(config | {"data": str(tmp_path / "gone")}))
+    messages = []
+    bake_run(run, tmp_path / "b.vitrina", BakeConfig(**FAST, levels=1), log=messages.append)
+    assert "the bake checks orbit views" in "\n".join(messages)

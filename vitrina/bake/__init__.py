@@ -18,6 +18,30 @@ __all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "asset_background
            "render_field"]
 
 
+def training_cameras(run: Path, log=print):
+    """The cameras a run trained from (its ``config.json``'s dataset and training frames), for the
+    bake's checks; None (said in the log) when the run has no config or its dataset is not at hand."""
+    import json
+
+    from vitrina.datasets import load
+    from vitrina.errors import VitrinaError
+
+    config = Path(run) / "config.json"
+    if not config.exists():
+        return None
+    saved = json.loads(config.read_text())
+    try:
+        cameras = load(Path(saved["data"])).cameras[list(saved["train_frames"])]
+    except (VitrinaError, OSError, KeyError, IndexError, ValueError) as exc:
+        log(f"  note: the run's dataset is not at hand ({str(exc).splitlines()[0][:80]}); the bake checks "
+            "orbit views")
+        return None
+    if cameras.is_distorted.any():
+        return None  # the player draws pinhole cameras only
+    log(f"  bake checks: from the run's {len(cameras)} training cameras")
+    return cameras
+
+
 def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     """Bake the field of a run folder (or a ``field.pt``) into ``out``; returns the bake report with
     the file's size."""
@@ -26,8 +50,9 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
 
     field, occupancy, extra = load_field(run)
     note_view_dependent(field, log, kept=config.view_dependent)
+    cameras = training_cameras(run, log)
     start = time.perf_counter()
-    result = bake(field, config, occupancy, background=asset_background(extra, log), log=log)
+    result = bake(field, config, occupancy, background=asset_background(extra, log), log=log, cameras=cameras)
     write_asset(out, result.asset)
     report = dict(result.report)
     report.update(path=str(out), bytes=Path(out).stat().st_size, seconds=round(time.perf_counter() - start, 2))

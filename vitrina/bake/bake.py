@@ -102,14 +102,26 @@ def _sparse(vs, origin, dims, b, bricks, mask: np.ndarray, values: np.ndarray) -
     return SparseLevel(vs, origin, dims, b, ind, np.ascontiguousarray(values[..., :4]), view)
 
 
-class CheckViews:
-    """Low-resolution orbit views for the bake's own quality checks: the field's renders, and the
-    player's render of a level with the same step and termination (so differences are the bake's)."""
+def check_cameras(cameras: Cameras, count: int, width: int) -> Cameras:
+    """``count`` of ``cameras`` evenly spaced, each resized to ``width`` pixels wide (same field of view)."""
+    picks = np.unique(np.linspace(0, len(cameras) - 1, count).round().astype(int))
+    scaled = [cameras[int(i)].scaled(width / float(cameras.width[i])) for i in picks]
+    return Cameras(np.concatenate([c.c2w for c in scaled]), *(np.concatenate([getattr(c, k) for c in scaled])
+                   for k in ("fx", "fy", "cx", "cy", "width", "height", "distortion")))
 
-    def __init__(self, field, occupancy, voxel_size: float, config: BakeConfig, background):
+
+class CheckViews:
+    """Low-resolution views for the bake's own quality checks: the field's renders, and the player's
+    render of a level with the same step and termination (so differences are the bake's). The views are
+    ``cameras`` (the capture's own, when the run's dataset is at hand: see :func:`check_cameras`), else
+    an orbit around the box."""
+
+    def __init__(self, field, occupancy, voxel_size: float, config: BakeConfig, background,
+                 cameras: Cameras | None = None):
         self.box = np.asarray(field.box.numpy(), np.float64)
         self.background = background
-        self.cams = orbit_cameras(self.box, config.check_views, config.check_size, config.check_size)
+        self.cams = cameras if cameras is not None else \
+            orbit_cameras(self.box, config.check_views, config.check_size, config.check_size)
         self.render_cfg = RenderConfig(step_ratio=config.step_ratio, early_stop=1e-3, lod=False)
         step = config.step_ratio * voxel_size
         self.refs = [render_field(field, self.cams, i, step, occupancy, background, 1e-3)
@@ -222,11 +234,14 @@ def quantize_level(level: SparseLevel, bits, gamma: float) -> QuantizedLevel:
 
 
 def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | None = None,
-         background=(1.0, 1.0, 1.0), log=print) -> BakeResult:
+         background=(1.0, 1.0, 1.0), log=print, cameras: Cameras | None = None) -> BakeResult:
     """Bake any field with ``box``, ``query_density`` and ``query_rgb`` into an :class:`Asset`.
 
     ``occupancy`` (the run's, if it has one) says where the field can be non-empty; without it the
-    field is probed. Returns the asset and the intermediate levels (for measuring each step's cost).
+    field is probed. ``cameras`` (e.g. the capture's training cameras) are where the error control and
+    the pruning check look from: ``check_views`` of them at ``check_size`` pixels wide; without them,
+    an orbit around the box, where a scene in a large box shows small (DTU-20, pico4: pruning costs
+    0.85 dB on the held-out views while the orbit views called it 38 dB from the unpruned level). Returns the asset and the intermediate levels (for measuring each step's cost).
     A grid field with view-dependent colour keeps it (``config.view_dependent``).
     """
     rng = np.random.default_rng(config.seed)
@@ -253,7 +268,8 @@ def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | No
                               "bricks_sampled": int(mask.sum()), "sample_s": round(time.perf_counter() - t, 2)})
     timings["sample_s"] = round(time.perf_counter() - t0, 2)
     t = time.perf_counter()
-    views = CheckViews(field, occupancy, raw[0].voxel_size, config, background)
+    check = None if cameras is None else check_cameras(cameras, config.check_views, config.check_size)
+    views = CheckViews(field, occupancy, raw[0].voxel_size, config, background, check)
     control = error_control(field, views, raw[0], config, rng, log)
     timings["error_control_s"] = round(time.perf_counter() - t, 2)
     t = time.perf_counter()
