@@ -241,7 +241,8 @@ def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | No
     field is probed. ``cameras`` (e.g. the capture's training cameras) are where the error control and
     the pruning check look from: ``check_views`` of them at ``check_size`` pixels wide; without them,
     an orbit around the box, where a scene in a large box shows small (DTU-20, pico4: pruning costs
-    0.85 dB on the held-out views while the orbit views called it 38 dB from the unpruned level). Returns the asset and the intermediate levels (for measuring each step's cost).
+    0.85 dB on the held-out views while the orbit views called it 38 dB from the unpruned level).
+    Returns the asset and the intermediate levels (for measuring each step's cost).
     A grid field with view-dependent colour keeps it (``config.view_dependent``).
     """
     rng = np.random.default_rng(config.seed)
