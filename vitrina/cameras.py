@@ -136,8 +136,9 @@ class Cameras:
         o, d = self.pixel_rays(i, np.stack([jj.ravel(), ii.ravel()], -1))
         return o.reshape(*jj.shape, 3), d.reshape(*jj.shape, 3)
 
-    def scaled(self, factor: float) -> "Cameras":
-        """The same cameras for images resized by ``factor`` (e.g. 0.5 halves width and height)."""
+    def scaled(self, factor) -> "Cameras":
+        """The same cameras for images resized by ``factor`` (e.g. 0.5 halves width and height): a number,
+        or ``(N,)`` one per camera."""
         return Cameras(self.c2w.copy(), self.fx * factor, self.fy * factor, self.cx * factor,
                        self.cy * factor, np.round(self.width * factor), np.round(self.height * factor),
                        self.distortion.copy())

@@ -104,10 +104,8 @@ def _sparse(vs, origin, dims, b, bricks, mask: np.ndarray, values: np.ndarray) -
 
 def check_cameras(cameras: Cameras, count: int, width: int) -> Cameras:
     """``count`` of ``cameras`` evenly spaced, each resized to ``width`` pixels wide (same field of view)."""
-    picks = np.unique(np.linspace(0, len(cameras) - 1, count).round().astype(int))
-    scaled = [cameras[int(i)].scaled(width / float(cameras.width[i])) for i in picks]
-    return Cameras(np.concatenate([c.c2w for c in scaled]), *(np.concatenate([getattr(c, k) for c in scaled])
-                   for k in ("fx", "fy", "cx", "cy", "width", "height", "distortion")))
+    picks = cameras[np.unique(np.linspace(0, len(cameras) - 1, count).round().astype(int))]
+    return picks.scaled(width / picks.width)
 
 
 class CheckViews:

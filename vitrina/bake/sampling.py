@@ -14,11 +14,9 @@ import torch
 import torch.nn.functional as F
 from numba import njit, prange
 
-from vitrina.fields.grid import SH_C0, SH_C1, GridField
+from vitrina.fields.grid import SH_RATIO, GridField
 from vitrina.render import OccupancyGrid
 
-
-SH_RATIO = SH_C1 / SH_C0
 
 
 def halton(n: int) -> np.ndarray:
@@ -159,7 +157,7 @@ def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize
     ns = base.shape[0]
     for v in prange(corner.shape[0]):
         acc_s, acc_r, acc_g, acc_b = 0.0, 0.0, 0.0, 0.0
-        acc_v = np.zeros(9)
+        acc_v = np.zeros(9 if view else 0)
         for s in range(ns):
             ix, fx = _grid_coord(corner[v, 0], base[s, 0], shift[v, 0], vs, bmin[0], bsize[0], r)
             iy, fy = _grid_coord(corner[v, 1], base[s, 1], shift[v, 1], vs, bmin[1], bsize[1], r)

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 
 SH_C0 = 0.28209479177387814  # real spherical-harmonics constants (degree 0 and 1)
 SH_C1 = 0.4886025119029199
+SH_RATIO = SH_C1 / SH_C0  # a degree-1 coefficient's weight in the logit, relative to the DC one's
 
 
 @dataclass

@@ -21,14 +21,13 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from vitrina.fields.grid import SH_C0, SH_C1
+from vitrina.fields.grid import SH_RATIO
 from vitrina.render.sampling import OccupancyGrid, ray_box
 
 N_OUT = 5  # rgb, depth, opacity
 # samples per ray the forward records for the backward (36 bytes each; a 4096-ray batch: 19 MB);
 # rays with more are re-marched
 SAVED_SAMPLES = 128
-SH_RATIO = SH_C1 / SH_C0
 
 
 @njit(inline="always", fastmath=True, cache=True)

@@ -87,9 +87,14 @@ ivec2 brickAt(int k, ivec3 b) {
   return texelFetch(uIndirection, ivec3(b.x, b.y, b.z + uIndZ[k]), 0).rg;
 }
 
-uvec2 voxelAt(int brick, ivec3 local) {
+// the texel of voxel `local` of pool brick `brick` (in uPool, and in uView alike)
+ivec3 atlasTexel(int brick, ivec3 local) {
   ivec3 atlas = ivec3(brick % uAtlas.x, (brick / uAtlas.x) % uAtlas.y, brick / (uAtlas.x * uAtlas.y));
-  return texelFetch(uPool, (atlas << uBrickShift) + local, 0).rg;
+  return (atlas << uBrickShift) + local;
+}
+
+uvec2 voxelAt(int brick, ivec3 local) {
+  return texelFetch(uPool, atlasTexel(brick, local), 0).rg;
 }
 
 ivec2 tableAt(int i) {
@@ -107,8 +112,7 @@ ivec2 tableAt(int i) {
 // With uHasView the colour is seen along the unit ray direction `dir`: sigmoid(logit(rgb) + a . dir),
 // a (per channel) interpolated with the colour's weights.
 vec3 viewLogit(int brick, ivec3 local, int k, vec3 dir) {
-  ivec3 atlas = ivec3(brick % uAtlas.x, (brick / uAtlas.x) % uAtlas.y, brick / (uAtlas.x * uAtlas.y));
-  uvec3 words = texelFetch(uView, (atlas << uBrickShift) + local, 0).xyz;
+  uvec3 words = texelFetch(uView, atlasTexel(brick, local), 0).xyz;
   vec3 code[3];
   code[0] = vec3(uvec3(words.x, words.x >> 8, words.x >> 16) & 255u);
   code[1] = vec3(uvec3(words.x >> 24, words.y, words.y >> 8) & 255u);
