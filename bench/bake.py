@@ -24,8 +24,9 @@ import numpy as np
 
 from vitrina import datasets
 from vitrina.asset import asset_bytes
-from vitrina.bake import bake, preset, psnr, render_field
+from vitrina.bake import bake, preset, render_field
 from vitrina.cameras import Cameras
+from vitrina.evaluate import psnr
 from vitrina.player import PlayerScene, RenderConfig
 from vitrina.train.checkpoint import load_field
 

@@ -26,7 +26,8 @@ from rich.console import Console
 from rich.table import Table
 
 from vitrina.asset import read_asset
-from vitrina.bake import bake_run, preset, psnr
+from vitrina.bake import bake_run, preset
+from vitrina.evaluate import psnr
 from vitrina.player import PlayerScene, orbit_cameras
 from vitrina.viewer import ViewerConfig, make_server
 

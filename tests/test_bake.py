@@ -7,10 +7,11 @@ import torch
 
 from _fields import dense_density, glossy_field, textured_field
 from vitrina.asset import asset_bytes, parse_asset
-from vitrina.bake import BakeConfig, LodConfig, bake, preset, psnr, render_field
+from vitrina.bake import BakeConfig, LodConfig, bake, preset, render_field
 from vitrina.bake.bake import level_grid
 from vitrina.bake.sampling import candidate_bricks, halton, probe_occupancy, sample_bricks
 from vitrina.errors import VitrinaError
+from vitrina.evaluate import psnr
 from vitrina.fields.grid import GridField, GridFieldConfig, trilinear
 from vitrina.player import PlayerScene, RenderConfig, orbit_cameras
 from vitrina.player.kernel import _level_at

@@ -9,10 +9,11 @@ from PIL import Image
 
 from _fields import textured_field
 from vitrina.asset import parse_asset, asset_bytes
-from vitrina.bake import BakeConfig, LodConfig, bake, psnr
+from vitrina.bake import BakeConfig, LodConfig, bake
 from vitrina.cameras import look_at
 from vitrina.cli import main
 from vitrina.errors import VitrinaError
+from vitrina.evaluate import psnr
 from vitrina.player import PlayerScene, RenderConfig, cameras_from_json, dequantize_level, orbit_cameras
 from vitrina.render import render_rays
 from vitrina.train.checkpoint import save_field

@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 
 from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, read_asset, write_asset
-from vitrina.bake import BakeConfig, bake, bake_run, psnr
+from vitrina.bake import BakeConfig, bake, bake_run
 from vitrina.bake.bake import level_grid, quantize_level
 from vitrina.cli import main
+from vitrina.evaluate import psnr
 from vitrina.player import PlayerScene, SparseLevel, cameras_from_json, orbit_cameras
 from vitrina.player.dynamic import AnimatedScene
 from vitrina.train import TrainConfig

@@ -11,10 +11,10 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from vitrina.bake.bake import BakeResult, asset_background, bake, note_view_dependent, psnr, render_field
+from vitrina.bake.bake import BakeResult, asset_background, bake, note_view_dependent, render_field
 from vitrina.bake.config import PRESETS, BakeConfig, LodConfig, preset
 
-__all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "asset_background", "bake", "bake_run", "preset", "psnr",
+__all__ = ["PRESETS", "BakeConfig", "BakeResult", "LodConfig", "asset_background", "bake", "bake_run", "preset",
            "render_field"]
 
 

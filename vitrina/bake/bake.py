@@ -17,6 +17,7 @@ from vitrina.asset import Asset, QuantizedLevel, StaticObject
 from vitrina.bake.config import BakeConfig
 from vitrina.bake.sampling import candidate_bricks, has_view_dependence, probe_occupancy, sample_bricks
 from vitrina.cameras import Cameras
+from vitrina.evaluate import psnr
 from vitrina.fields.grid import GridField
 from vitrina.player import PlayerScene, RenderConfig, SparseLevel, orbit_cameras
 from vitrina.quantize import VIEW_COEFFICIENTS, quantize_density, quantize_rgb, quantize_view
@@ -86,11 +87,6 @@ def render_field(field, cameras: Cameras, i: int, step: float, occupancy: Occupa
     rgb = torch.cat([render(field, o[a:a + chunk], d[a:a + chunk], step, occupancy, bg, early_stop=early_stop)["rgb"]
                      for a in range(0, len(o), chunk)])
     return rgb.view(int(cameras.height[i]), int(cameras.width[i]), 3).numpy()
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2))
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
 
 
 def _sparse(vs, origin, dims, b, bricks, mask: np.ndarray, values: np.ndarray) -> SparseLevel:

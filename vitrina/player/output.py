@@ -96,7 +96,7 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
         record = {"frame": stems[k], "ms": round(result["seconds"] * 1000, 1),
                   "samples_per_ray": round(float(result["samples"].mean()), 2)}
         if ground_truth is not None:
-            from vitrina.bake import psnr
+            from vitrina.evaluate import psnr
 
             record["psnr"] = round(psnr(result["rgb"], ground_truth(k)), 3)
         if video:
