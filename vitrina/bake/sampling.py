@@ -18,7 +18,6 @@ from vitrina.fields.grid import SH_RATIO, GridField
 from vitrina.render import OccupancyGrid
 
 
-
 def halton(n: int) -> np.ndarray:
     """The first ``n`` points of the Halton sequence in bases 2, 3, 5: ``(n, 3)`` in [0, 1)."""
     out = np.zeros((n, 3))
