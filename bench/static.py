@@ -94,7 +94,7 @@ def save_run(trainer, name: str, train, out: Path) -> None:
 
 def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,
         save_dir: Path | None = None, max_steps: int = 100_000, sh_degree: int = 0,
-        appearance_loss: str | None = None) -> dict:
+        appearance_loss: str | None = None, alpha_weight: float | None = None) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
@@ -105,6 +105,8 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
     config.field = GridFieldConfig(sh_degree=sh_degree)
     if appearance_loss is not None:
         config.appearance_loss = appearance_loss
+    if alpha_weight is not None:
+        config.alpha_weight = alpha_weight
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
     probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
@@ -122,7 +124,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
     probes.append((round(fit["seconds"], 1), score(trainer, scene, probe_frames, in_mask)[0]))
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
             "semantic": config.semantic_weights is not None, "sh_degree": sh_degree,
-            "appearance_loss": config.appearance_loss,
+            "appearance_loss": config.appearance_loss, "alpha_weight": config.alpha_weight,
             "notes": trainer.notes, "psnr": final_psnr, "ssim": final_ssim, "train_s": round(fit["seconds"], 1),
             "steps": fit["steps"], "converged_at": fit["converged_at"], "load_s": round(load_s, 1),
             "loss_step0": trainer.initial_loss, "probes": probes,
@@ -149,6 +151,8 @@ def main() -> None:
                         help="1: view-dependent colour (degree-1 spherical harmonics, see README)")
     parser.add_argument("--appearance-loss", choices=["mse", "l1"], default=None,
                         help="L_app (default: the trainer's, MSE; see TrainConfig.appearance_loss)")
+    parser.add_argument("--alpha-weight", type=float, default=None,
+                        help="weight of the opacity-vs-alpha term of L_app on RGBA data (default: the trainer's; 0: off)")
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
                         help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
@@ -157,18 +161,18 @@ def main() -> None:
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
             new = [run(name, priors, args.budget_minutes, args.probe_seconds, save_dir=args.save_runs,
                        max_steps=args.max_steps, sh_degree=args.sh_degree,
-                       appearance_loss=args.appearance_loss)]
+                       appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight)]
             if priors and args.semantic_ablation:
                 new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True,
                                 save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=args.sh_degree,
-                                appearance_loss=args.appearance_loss))
+                                appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight))
             rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
             for r in new:
                 reach = time_to_reach(r["probes"], off["probes"][-1][1]) if off and r is not off else None
                 r["time_to_off_final_s"] = reach
                 print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3} semantic {r['semantic']!s:5} "
-                      f"sh {r['sh_degree']} L_app {r['appearance_loss']} "
+                      f"sh {r['sh_degree']} L_app {r['appearance_loss']} alpha {r['alpha_weight']:g} "
                       f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
                       f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
                       f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)

@@ -208,3 +208,39 @@ def test_convergence_waits_for_the_last_growth_stage(small_scene):
     fit = trainer.fit()
     assert trainer.field.resolution == 32
     assert fit["converged_at"] == 140 and fit["steps"] == 147  # the stage began at step 100: two windows after it
+
+
+def test_alpha_loss_keeps_background_coloured_matter_out_of_new_views(data_dir, small_scene):
+    """RGBA captures: matter the colour of the background costs no photometric error where the training
+    views see it against the background, so new views show it (lego-20 at 400 px: a white blob in front of
+    the loader); the opacity-vs-alpha term of L_app makes it cost. lego-20 at 100x100, 600 steps: on the
+    held-out views' transparent pixels mean opacity 0.0081 without the term, 0.0014 with it; mean
+    |opacity - alpha| 0.020 vs 0.012; PSNR 24.19 vs 24.80."""
+    from vitrina.datasets import load
+    from vitrina.render.views import render_image
+
+    scene = load(data_dir / "blender_lego_400").downscaled(4)
+    train, test = scene.splits["train"][0:100:5], scene.splits["test"][::8]
+    scores = {}
+    for weight in (0.0, 1.0):
+        config = TrainConfig(max_steps=600, rays_per_step=2048, resolution_schedule=((0.0, 48), (0.4, 64)),
+                             alpha_weight=weight, log_every=10_000)
+        trainer = Trainer(scene, config, train, log=lambda record: None)
+        assert trainer.rays.alpha is not None and ("alpha loss: on" in trainer.notes) == (weight > 0)
+        trainer.fit()
+        stray, error, quality = [], [], []
+        for i in test:
+            out = render_image(trainer.field, scene.cameras, i, trainer.sample_step, trainer.occupancy,
+                               trainer.background)
+            alpha = scene.load_rgba(i)[..., 3]
+            stray.append(out["opacity"][alpha == 0].mean())
+            error.append(np.abs(out["opacity"] - alpha).mean())
+            quality.append(psnr(out["rgb"], scene.load_image(i)))
+        scores[weight] = float(np.mean(stray)), float(np.mean(error)), float(np.mean(quality))
+    (stray_off, error_off, psnr_off), (stray_on, error_on, psnr_on) = scores[0.0], scores[1.0]
+    assert stray_on < 0.004 < stray_off, scores
+    assert error_on < 0.016 < error_off, scores
+    assert psnr_on >= psnr_off + 0.2, scores
+    # images without alpha (the synthetic capture is RGB): no alpha in the bank, and the log says so
+    rgb_only = _trainer(small_scene)
+    assert rgb_only.rays.alpha is None and "alpha loss: off (the images have no alpha)" in rgb_only.notes

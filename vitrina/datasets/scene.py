@@ -102,7 +102,10 @@ class Scene:
 
     def load_image(self, i: int) -> np.ndarray:
         """Image i as float32 RGB ``(H, W, 3)``; RGBA is composited onto ``background``."""
-        img = self.load_rgba(i)
+        return self.composite(self.load_rgba(i))
+
+    def composite(self, img: np.ndarray) -> np.ndarray:
+        """``(H, W, 3|4)`` in [0, 1] -> RGB ``(H, W, 3)``: RGBA composited onto ``background``."""
         if img.shape[-1] == 4:
             alpha = img[..., 3:]
             img = img[..., :3] * alpha + self.background * (1.0 - alpha)

@@ -15,6 +15,7 @@ class RayBank:
     origins: torch.Tensor  # (N, 3) world
     dirs: torch.Tensor  # (N, 3) unit
     rgb: torch.Tensor  # (N, 3) in [0, 1], composited on the scene background
+    alpha: torch.Tensor | None  # (N,) the images' alpha in [0, 1] (RGBA captures); None: the images have none
     z_scale: torch.Tensor  # (N,) z-depth per unit of distance along the ray (depth = distance * z_scale)
     weight: torch.Tensor | None = None  # (N,) semantic weight of the appearance loss; None = uniform
     depth: torch.Tensor | None = None  # (N,) prior distance along the ray (scene units), 0 = none
@@ -32,10 +33,10 @@ class RayBank:
 
 
 def build_ray_bank(scene: Scene, frames, class_weights: dict[int, float] | None = None) -> RayBank:
-    """Rays of every pixel of ``frames``. With ``class_weights`` (label value -> weight) and label maps
-    in the scene, each ray gets the weight of its pixel's class (the semantic prior of L_app);
-    frames without a mask get the mean weight."""
-    parts, weights = [], []
+    """Rays of every pixel of ``frames``, with the images' alpha when every one of them has it. With
+    ``class_weights`` (label value -> weight) and label maps in the scene, each ray gets the weight of
+    its pixel's class (the semantic prior of L_app); frames without a mask get the mean weight."""
+    parts, weights, alphas = [], [], []
     use_masks = bool(class_weights) and scene.has_masks
     lut = np.zeros(256, np.float32)
     if use_masks:
@@ -44,13 +45,18 @@ def build_ray_bank(scene: Scene, frames, class_weights: dict[int, float] | None 
             lut[label] = w
     for i in frames:
         o, d, z = camera_rays(scene.cameras, int(i))
-        rgb = torch.from_numpy(np.ascontiguousarray(scene.load_image(int(i)).reshape(-1, 3), dtype=np.float32))
+        rgba = scene.load_rgba(int(i))
+        rgb = torch.from_numpy(np.ascontiguousarray(scene.composite(rgba).reshape(-1, 3), dtype=np.float32))
         parts.append((o, d, rgb, z))
+        alphas.append(torch.from_numpy(np.ascontiguousarray(rgba[..., 3].reshape(-1), dtype=np.float32))
+                      if rgba.shape[-1] == 4 else None)
         if use_masks:
             mask = scene.load_mask(int(i))
             weights.append(torch.from_numpy(lut[mask.reshape(-1)]) if mask is not None
                            else torch.full((len(o),), lut[255]))
-    bank = RayBank(*(torch.cat(p) for p in zip(*parts)))
+    origins, dirs, rgb, z_scale = (torch.cat(p) for p in zip(*parts))
+    alpha = torch.cat(alphas) if alphas and all(a is not None for a in alphas) else None
+    bank = RayBank(origins, dirs, rgb, alpha, z_scale)
     if use_masks:
         bank.weight = torch.cat(weights)
     return bank

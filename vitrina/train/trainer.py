@@ -4,7 +4,8 @@ Per step: a batch of random training rays is rendered by the fused kernel (occup
 early termination) and the loss of the paper, ``L = alpha * L_geo + beta * L_app + gamma * L_reg``,
 is back-propagated through it:
 
-- ``L_app``: the photometric error (MSE or L1), each ray weighted by its pixel's semantic class
+- ``L_app``: the photometric error (MSE or L1), plus the error of the rendered opacity against the
+  images' alpha when they have one (RGBA captures), each ray weighted by its pixel's semantic class
   (product 0.7, stand 0.2, background 0.1) when the scene has label maps;
 - ``L_geo``: the rendered ray distance against the depth prior of :mod:`vitrina.priors` (sparse SfM
   points, confident; the Poisson surface through them, less so), in units of the scene box;
@@ -87,6 +88,13 @@ class TrainConfig:
     # for the weights. A background weighted 0.1 is fitted loosely, and what explains it badly floats in
     # front of the product in new views.
     semantic_weights: tuple | None = None
+    # RGBA captures: L_app also holds alpha_weight x the error (MSE or L1, as appearance_loss) of each
+    # ray's opacity against its pixel's alpha. Without it, matter the colour of the background costs
+    # nothing where the training views see it against the background and nothing where they see it
+    # hidden behind the object, and new views show it (lego-20: a white blob in front of the loader in
+    # the front views, 19.6 dB on test frame 148). lego-20, 4000 steps, one thread, 9 test views:
+    # 24.77 dB without, 25.81 with 0.1 (outside beta), 25.84 with 0.5 (training views 29.72 / 29.82 / 29.84)
+    alpha_weight: float = 1.0
     # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step.
     # lego-20, 5000 steps, 4 test views, one thread, with anneal 0.2: 26.12 dB at 2e-4 / 2e-3, 26.35 at
     # 6e-5 / 6e-4, 26.12 at 2e-5 / 2e-4 (train views 28.4, 29.4, 29.7: less smoothing fits them better,
@@ -196,6 +204,8 @@ class Trainer:
         self.extent = float((self.box[1] - self.box[0]).max())  # scene units per unit of L_geo
         self.notes.append("semantic weights: " + ("per class from the label maps" if self.rays.weight is not None
                           else "off (no label maps)" if config.semantic_weights else "off"))
+        self.notes.append("alpha loss: " + ("off" if config.alpha_weight <= 0 else "on" if self.rays.alpha is not None
+                          else "off (the images have no alpha)"))
         self.prior = None
         self.initialised_from_points = False
         points = None if points is None else np.asarray(points, dtype=np.float32)
@@ -496,7 +506,10 @@ class Trainer:
                                 self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
         err = out["rgb"][:n] - target
         mse = err.detach().pow(2).mean().item()
-        per_ray = (err.pow(2) if cfg.appearance_loss == "mse" else err.abs()).mean(-1)
+        error = (lambda e: e.pow(2)) if cfg.appearance_loss == "mse" else (lambda e: e.abs())
+        per_ray = error(err).mean(-1)
+        if rays.alpha is not None and cfg.alpha_weight > 0:
+            per_ray = per_ray + cfg.alpha_weight * error(out["opacity"][:n] - rays.alpha[idx])
         if rays.weight is not None:
             w = rays.weight[idx]
             appearance = (w * per_ray).sum() / w.sum().clamp(min=1e-8)
