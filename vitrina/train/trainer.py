@@ -79,8 +79,8 @@ class TrainConfig:
     # object (lego-20, 4000 steps, 25.49 vs 25.72 and 25.85; DTU-20, 3000 steps, 20.48 vs 20.91; synth
     # watch, 2500 steps, 24.46 vs 27.88) and loses on fern (3000 steps, 23.70 vs 22.81); but its steps
     # are slower (more samples a ray), and at the 10-minute budget DTU-20 ends at 22.00 with MSE (12.3 k
-    # steps) vs 21.69 with L1 (9.5 k); lego-20 26.51 with MSE (17.6 k) vs 26.94 with L1 (12.7 k). Up on
-    # one scored protocol, down on the other: MSE stays
+    # steps) vs 21.69 with L1 (9.5 k); lego-20 26.51 with MSE (17.6 k) vs 26.94 with L1 (12.7 k), and with
+    # the alpha term below 26.89 with MSE (15.6 k) vs 26.76 with L1 (17.9 k). MSE stays
     appearance_loss: str = "mse"
     # weights of L_app per class (background, stand, product), e.g. SEMANTIC_WEIGHTS; None: uniform.
     # Uniform by measurement (issue 5): DTU-20, product-region PSNR after 3000 steps 18.67 uniform vs
@@ -92,8 +92,9 @@ class TrainConfig:
     # ray's opacity against its pixel's alpha. Without it, matter the colour of the background costs
     # nothing where the training views see it against the background and nothing where they see it
     # hidden behind the object, and new views show it (lego-20: a white blob in front of the loader in
-    # the front views, 19.6 dB on test frame 148). lego-20, 4000 steps, one thread, 9 test views:
-    # 24.77 dB without, 25.81 with 0.1 (outside beta), 25.84 with 0.5 (training views 29.72 / 29.82 / 29.84)
+    # the front views, 19.6 dB on test frame 148). lego-20, 4000 steps, one thread, 9 test views: 24.71 dB
+    # without; 25.81 at 0.5, 25.82 at 1.0 (training views 29.72, 29.85, 29.83); added outside beta instead,
+    # 0.1: 25.81, 0.5: 25.84, 2.0: 25.70. 10 minutes, all 25 test frames: 26.51 -> 26.89 / SSIM 0.915
     alpha_weight: float = 1.0
     # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step.
     # lego-20, 5000 steps, 4 test views, one thread, with anneal 0.2: 26.12 dB at 2e-4 / 2e-3, 26.35 at
