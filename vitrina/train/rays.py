@@ -15,11 +15,11 @@ class RayBank:
     origins: torch.Tensor  # (N, 3) world
     dirs: torch.Tensor  # (N, 3) unit
     rgb: torch.Tensor  # (N, 3) in [0, 1], composited on the scene background
-    alpha: torch.Tensor | None  # (N,) the images' alpha in [0, 1] (RGBA captures); None: the images have none
     z_scale: torch.Tensor  # (N,) z-depth per unit of distance along the ray (depth = distance * z_scale)
     weight: torch.Tensor | None = None  # (N,) semantic weight of the appearance loss; None = uniform
     depth: torch.Tensor | None = None  # (N,) prior distance along the ray (scene units), 0 = none
     depth_confidence: torch.Tensor | None = None  # (N,) weight of that prior in L_geo
+    alpha: torch.Tensor | None = None  # (N,) the images' alpha in [0, 1] (RGBA captures); None: the images have none
 
     def __len__(self) -> int:
         return self.origins.shape[0]
@@ -54,9 +54,9 @@ def build_ray_bank(scene: Scene, frames, class_weights: dict[int, float] | None 
             mask = scene.load_mask(int(i))
             weights.append(torch.from_numpy(lut[mask.reshape(-1)]) if mask is not None
                            else torch.full((len(o),), lut[255]))
-    origins, dirs, rgb, z_scale = (torch.cat(p) for p in zip(*parts))
-    alpha = torch.cat(alphas) if alphas and all(a is not None for a in alphas) else None
-    bank = RayBank(origins, dirs, rgb, alpha, z_scale)
+    bank = RayBank(*(torch.cat(p) for p in zip(*parts)))
+    if alphas and all(a is not None for a in alphas):
+        bank.alpha = torch.cat(alphas)
     if use_masks:
         bank.weight = torch.cat(weights)
     return bank
