@@ -1,3 +1,4 @@
+import numpy as np
 """The grid field's fast gather against grid_sample (the slow reference): values and gradients."""
 import torch
 
@@ -64,3 +65,27 @@ def test_resample_into_a_smaller_box_keeps_the_function():
     assert field.resolution == 17 and torch.equal(field.box, inner)
     torch.testing.assert_close(before[0], after[0], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(before[1], after[1], atol=1e-5, rtol=1e-5)
+
+
+def _full_tv(grid: torch.Tensor, r: int) -> torch.Tensor:
+    """Mean over the voxels with all +1 neighbours of the summed squared differences to them."""
+    v = grid.view(r, r, r, -1)[:, :, :, :]
+    core = v[:-1, :-1, :-1]
+    return sum(((v[1:, :-1, :-1] - core) ** 2, (v[:-1, 1:, :-1] - core) ** 2, (v[:-1, :-1, 1:] - core) ** 2)).sum(-1).mean()
+
+
+def test_tv_on_random_blocks_is_the_full_tv_in_expectation_and_its_gradient_exact():
+    from vitrina.fields.regularizers import add_tv_grad
+
+    r, weight = 20, 0.5
+    grid = torch.nn.Parameter(torch.randn(r ** 3, 3))
+    generator = torch.Generator().manual_seed(0)
+    losses = [add_tv_grad(grid, r, 2000, weight, generator) for _ in range(300)]
+    full = float(_full_tv(grid.detach(), r)) * weight
+    assert abs(np.mean(losses) - full) < 0.02 * full  # each sample is unbiased
+    # the accumulated gradient of 300 calls, divided by 300, is the full TV's gradient within noise
+    reference = torch.nn.Parameter(grid.detach().clone())
+    (weight * _full_tv(reference, r)).backward()
+    mean_grad = grid.grad / 300
+    rel = (mean_grad - reference.grad).norm() / reference.grad.norm()
+    assert rel < 0.15, rel  # sampling noise ~0.10; blocks that under-cover the ends of z gave 0.31
