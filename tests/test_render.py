@@ -94,3 +94,33 @@ def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree, saved
         torch.testing.assert_close(b.detach(), a.detach(), atol=2e-5, rtol=1e-4)
     assert slow[6] == pytest.approx(fast[6]) and slow[6] > 5  # same samples, and enough of them
     assert slow[2].max() > 0.5 and slow[2].min() < 0.1  # both opaque and clear rays are exercised
+
+
+def test_kept_gradient_buffers_give_each_backward_its_own_gradient():
+    """GradientBuffers reused over steps (and after a backward that failed half-way) must not carry one
+    step's gradient into the next: every backward equals one with fresh buffers."""
+    from vitrina.render.fused import GradientBuffers
+
+    torch.manual_seed(0)
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    field = GridField(GridFieldConfig(resolution=24), box)
+    with torch.no_grad():
+        field.density.copy_(torch.randn_like(field.density) * 3 + 2)
+        field.colour.copy_(torch.randn_like(field.colour))
+    kept = GradientBuffers()
+
+    def gradients(seed, buffers):
+        field.zero_grad(set_to_none=True)
+        o, d = random_rays(200, seed=seed)
+        out = render_rays_fused(field, o * 1.5, d, 0.03, None, torch.ones(3), gradient_buffers=buffers)
+        (out["rgb"].sum() + out["opacity"].sum()).backward()
+        return field.density.grad.clone(), field.colour.grad.clone()
+
+    for seed in (1, 2, 3):
+        if seed == 3:
+            kept.dirty = True  # as if the last backward had been interrupted
+            kept.density[-1] += 1.0
+        fresh, reused = gradients(seed, None), gradients(seed, kept)
+        for a, b in zip(fresh, reused):
+            assert a.abs().max() > 0
+            torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-5)

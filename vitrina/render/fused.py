@@ -261,11 +261,15 @@ class _FusedRender(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out, _grad_counts):
         density, colour = ctx.saved_tensors
-        grad_d, grad_c = grid_grad_buffers(density, colour)
+        buffers = ctx.args["gradient_buffers"]
+        grad_d, grad_c = grid_grad_buffers(density, colour) if buffers is None else buffers.take(density, colour)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
         _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c, ctx.counts,
                   *ctx.saved)
-        return (*sum_grid_grads(grad_d, grad_c, density), background_grad(grad_out, ctx.out), None)
+        grads = sum_grid_grads(grad_d, grad_c, density, clear=buffers is not None)
+        if buffers is not None:
+            buffers.dirty = False
+        return (*grads, background_grad(grad_out, ctx.out), None)
 
 
 def grid_grad_buffers(density: torch.Tensor, colour: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -276,11 +280,51 @@ def grid_grad_buffers(density: torch.Tensor, colour: torch.Tensor) -> tuple[np.n
             np.zeros((n_chunks,) + tuple(colour.shape), np.float32))
 
 
-def sum_grid_grads(grad_d: np.ndarray, grad_c: np.ndarray, density: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The buffers of :func:`grid_grad_buffers` summed: the gradients of density (shaped like it) and colour."""
-    for k in range(1, grad_d.shape[0]):  # in place: numpy's sum(0) over huge arrays is 5-20x slower here
-        grad_d[0] += grad_d[k]
-        grad_c[0] += grad_c[k]
+class GradientBuffers:
+    """The buffers of :func:`grid_grad_buffers` kept from one backward to the next (a trainer's: one per
+    grid size). Allocating and faulting in threads x R^3 x C fresh floats every step cost ~10 of a
+    160^3 step's ~80 ms on lego-20. The gradients a backward returns are views of the first thread's
+    buffer, valid until the next backward that takes these buffers: drop them first (``zero_grad(
+    set_to_none=True)``), and never accumulate two such backwards into one ``.grad``."""
+
+    def __init__(self):
+        self.density = self.colour = None
+        self.dirty = False  # a backward took them and did not finish: every thread's buffer needs zeroing
+
+    def take(self, density: torch.Tensor, colour: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        threads = numba.get_num_threads()
+        if (self.density is None or self.density.shape != (threads, density.shape[0])
+                or self.colour.shape != (threads,) + tuple(colour.shape)):
+            self.density, self.colour = grid_grad_buffers(density, colour)
+        elif self.dirty:
+            self.density.fill(0.0)
+            self.colour.fill(0.0)
+        else:  # the others were cleared when summed into the first; it holds the last gradient
+            self.density[0].fill(0.0)
+            self.colour[0].fill(0.0)
+        self.dirty = True
+        return self.density, self.colour
+
+
+@njit(parallel=True, cache=True)
+def _sum_into_first(grad, clear):
+    """``grad (T, n)``: row 0 += the other rows (which become 0 when ``clear``)."""
+    for i in prange(grad.shape[1]):
+        total = grad[0, i]
+        for t in range(1, grad.shape[0]):
+            total += grad[t, i]
+            if clear:
+                grad[t, i] = 0.0
+        grad[0, i] = total
+
+
+def sum_grid_grads(grad_d: np.ndarray, grad_c: np.ndarray, density: torch.Tensor,
+                   clear: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The buffers of :func:`grid_grad_buffers` summed into the first thread's (the others zeroed with
+    ``clear``): the gradients of density (shaped like it) and colour."""
+    if grad_d.shape[0] > 1:
+        _sum_into_first(grad_d, clear)
+        _sum_into_first(grad_c.reshape(grad_c.shape[0], -1), clear)
     return torch.from_numpy(grad_d[0]).view_as(density), torch.from_numpy(grad_c[0])
 
 
@@ -297,8 +341,10 @@ def _kernel_args(args, density, colour):
 
 def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
                       occupancy: OccupancyGrid | None = None, background: torch.Tensor | None = None,
-                      jitter: bool = False, early_stop: float = 1e-3) -> dict[str, torch.Tensor]:
+                      jitter: bool = False, early_stop: float = 1e-3,
+                      gradient_buffers: GradientBuffers | None = None) -> dict[str, torch.Tensor]:
     """Same contract as :func:`vitrina.render.render_rays` (CPU tensors, float32, unit ``dirs``).
+    ``gradient_buffers``: reuse these for the grid's gradient (see :class:`GradientBuffers`).
 
     ``background`` is ``(3,)`` or per ray ``(N, 3)`` (e.g. an environment map looked up by direction);
     gradients flow into it when it requires them.
@@ -314,7 +360,7 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         "offsets": offsets.numpy().astype(np.float32), "r": field.resolution, "degree": field.config.sh_degree,
         "bmin": box[0], "bsize": box[1] - box[0], "occ": occ.occupied.reshape(-1).numpy(),
         "g": occ.resolution, "step": float(step), "shift": float(field.config.density_shift),
-        "thr": float(early_stop),
+        "thr": float(early_stop), "gradient_buffers": gradient_buffers,
         "capacity": SAVED_SAMPLES if torch.is_grad_enabled() and (field.density.requires_grad or
                                                                    field.colour.requires_grad) else 0,
     }

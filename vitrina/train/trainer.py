@@ -36,7 +36,7 @@ from vitrina.fields.regularizers import add_tv_grad
 from vitrina.priors import GeometryPriorConfig, build_geometry_prior, prior_depths
 from vitrina.render import OccupancyGrid
 from vitrina.render.sampling import ray_box
-from vitrina.render.fused import render_rays_fused
+from vitrina.render.fused import GradientBuffers, render_rays_fused
 from vitrina.render.views import render_image
 from vitrina.train.rays import build_ray_bank
 
@@ -232,6 +232,7 @@ class Trainer:
             self._add_depth_prior()
         self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else self._auto_opacity_entropy()
         self.optimizer = self._make_optimizer()
+        self.gradient_buffers = GradientBuffers()
         self.step = 0
         self.elapsed = 0.0  # training seconds so far (survives a resume)
         self.stage = 1  # index of the next resolution_schedule entry
@@ -504,7 +505,8 @@ class Trainer:
         both = idx if depth_idx is None else torch.cat([idx, depth_idx])
         origins, dirs, target = rays.origins[both], rays.dirs[both], rays.rgb[idx]
         out = render_rays_fused(self.field, origins, dirs, self.sample_step, self.occupancy,
-                                self.background_for(dirs), jitter=True, early_stop=cfg.early_stop)
+                                self.background_for(dirs), jitter=True, early_stop=cfg.early_stop,
+                                gradient_buffers=self.gradient_buffers)
         err = out["rgb"][:n] - target
         mse = err.detach().pow(2).mean().item()
         error = (lambda e: e.pow(2)) if cfg.appearance_loss == "mse" else (lambda e: e.abs())
