@@ -96,7 +96,8 @@ class TrainConfig:
     # without; 25.81 at 0.5, 25.82 at 1.0 (training views 29.72, 29.85, 29.83); added outside beta instead,
     # 0.1: 25.81, 0.5: 25.84, 2.0: 25.70. 10 minutes, all 25 test frames: 26.51 -> 26.89 / SSIM 0.915
     alpha_weight: float = 1.0
-    # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step.
+    # L_reg = tv_density * TV(density) + tv_colour * TV(colour), on tv_voxels random voxels per step (in
+    # blocks of 16 along z, fields.regularizers: lego-20, 4000 steps, one thread, 344 -> 300 s, 25.82 -> 25.88 dB).
     # lego-20, 5000 steps, 4 test views, one thread, with anneal 0.2: 26.12 dB at 2e-4 / 2e-3, 26.35 at
     # 6e-5 / 6e-4, 26.12 at 2e-5 / 2e-4 (train views 28.4, 29.4, 29.7: less smoothing fits them better,
     # and below 6e-5 it stops helping the held-out ones); without the anneal, 6e-4 / 6e-3: 25.06
