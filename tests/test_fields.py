@@ -1,5 +1,5 @@
-import numpy as np
 """The grid field's fast gather against grid_sample (the slow reference): values and gradients."""
+import numpy as np
 import torch
 
 from vitrina.fields.grid import GridField, GridFieldConfig, trilinear, trilinear_reference
@@ -69,9 +69,10 @@ def test_resample_into_a_smaller_box_keeps_the_function():
 
 def _full_tv(grid: torch.Tensor, r: int) -> torch.Tensor:
     """Mean over the voxels with all +1 neighbours of the summed squared differences to them."""
-    v = grid.view(r, r, r, -1)[:, :, :, :]
+    v = grid.view(r, r, r, -1)
     core = v[:-1, :-1, :-1]
-    return sum(((v[1:, :-1, :-1] - core) ** 2, (v[:-1, 1:, :-1] - core) ** 2, (v[:-1, :-1, 1:] - core) ** 2)).sum(-1).mean()
+    neighbours = (v[1:, :-1, :-1], v[:-1, 1:, :-1], v[:-1, :-1, 1:])
+    return sum((n - core) ** 2 for n in neighbours).sum(-1).mean()
 
 
 def test_tv_on_random_blocks_is_the_full_tv_in_expectation_and_its_gradient_exact():

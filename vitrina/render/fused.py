@@ -283,9 +283,9 @@ def grid_grad_buffers(density: torch.Tensor, colour: torch.Tensor) -> tuple[np.n
 class GradientBuffers:
     """The buffers of :func:`grid_grad_buffers` kept from one backward to the next (a trainer holds one;
     it reallocates when the grid grows). Allocating and faulting in threads x R^3 x C fresh floats every
-    step cost ~10 of a 160^3 step's ~100 ms on lego-20. The gradients a backward returns are views of the first thread's
-    buffer, valid until the next backward that takes these buffers: drop them first (``zero_grad(
-    set_to_none=True)``), and never accumulate two such backwards into one ``.grad``."""
+    step cost ~10 of a 160^3 step's ~100 ms on lego-20. The gradients a backward returns are views of
+    the first thread's buffer, valid until the next backward that takes these buffers: drop them first
+    (``zero_grad(set_to_none=True)``), and never accumulate two such backwards into one ``.grad``."""
 
     def __init__(self):
         self.density = self.colour = None
