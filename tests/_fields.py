@@ -49,3 +49,27 @@ def glossy_field(resolution: int = 40) -> GridField:
             view[..., ch, 2] = 2.0 * torch.sin(3 * y - ch)
             view[..., ch, 3] = 2.0 * torch.cos(2 * z + 2 * ch)
     return field
+
+
+def sparse_and_masked_dense(r: int = 12, sh_degree: int = 0, seed: int = 0):
+    """A random dense field, a sparse copy keeping a ball of its vertices, and the dense field with the
+    other vertices set to what a sparse grid's empty vertex holds: the function the sparse one must be."""
+    from vitrina.fields.grid import EMPTY_RAW
+
+    torch.manual_seed(seed)
+    dense = GridField(GridFieldConfig(resolution=r, sh_degree=sh_degree), [[-1.0] * 3, [1.0] * 3])
+    with torch.no_grad():
+        dense.density.copy_(torch.randn_like(dense.density) * 3 + 2)
+        dense.colour.copy_(torch.randn_like(dense.colour))
+    t = torch.linspace(-1, 1, r)
+    xyz = torch.stack(torch.meshgrid(t, t, t, indexing="ij"), -1).view(-1, 3)
+    keep = xyz.norm(dim=-1) < 0.8
+    sparse = GridField(dense.config, dense.box, resolution=r)
+    with torch.no_grad():
+        sparse.density.copy_(dense.density)
+        sparse.colour.copy_(dense.colour)
+        sparse.resample(dense.box, r, keep)  # same box and resolution: the kept vertices' values exactly
+        dense.density[~keep] = EMPTY_RAW
+        dense.colour[~keep] = 0.0
+    return sparse, dense, keep
+

@@ -2,6 +2,7 @@
 import pytest
 import torch
 
+from _fields import sparse_and_masked_dense
 from vitrina.fields.grid import GridField, GridFieldConfig
 from vitrina.render import OccupancyGrid, composite, composite_reference, ray_box, render_rays, sample_rays
 from vitrina.render.fused import render_rays_fused
@@ -54,9 +55,10 @@ def test_composite_matches_reference_values_and_gradients():
     weights = torch.rand(3, generator=g)
     grads = []
     for out in (fast, slow):
-        loss = (out["rgb"] * weights).sum() + out["opacity"].sum() + 0.1 * out["depth"].sum()
+        loss = (out["rgb"] * weights).sum() + out["opacity"].sum() + 0.1 * out["depth"].sum() + out["distortion"].sum()
         grads.append(torch.autograd.grad(loss, (density, rgb)))
-    for key in ("rgb", "opacity", "depth"):
+    assert fast["distortion"].max() > 0.01  # the ray's weights are spread: the distortion is exercised
+    for key in ("rgb", "opacity", "depth", "distortion"):
         torch.testing.assert_close(fast[key], slow[key], atol=1e-5, rtol=1e-5)
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
@@ -86,13 +88,15 @@ def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree, saved
         background.grad = None
         out = render(field, o, d, 0.03, occupancy, background, early_stop=1e-2)
         loss = (out["rgb"] * torch.tensor([0.3, -0.7, 0.2])).sum() + 0.1 * out["depth"].sum() + out["opacity"].sum()
+        loss = loss + 2.0 * out["distortion"].sum()
         loss.backward()
-        results.append((out["rgb"], out["depth"], out["opacity"], field.density.grad.clone(),
+        results.append((out["rgb"], out["depth"], out["opacity"], out["distortion"], field.density.grad.clone(),
                         field.colour.grad.clone(), background.grad.clone(), out["samples_per_ray"]))
     slow, fast = results
-    for a, b in zip(slow[:6], fast[:6]):
+    assert slow[3].max() > 0.01
+    for a, b in zip(slow[:7], fast[:7]):
         torch.testing.assert_close(b.detach(), a.detach(), atol=2e-5, rtol=1e-4)
-    assert slow[6] == pytest.approx(fast[6]) and slow[6] > 5  # same samples, and enough of them
+    assert slow[7] == pytest.approx(fast[7]) and slow[7] > 5  # same samples, and enough of them
     assert slow[2].max() > 0.5 and slow[2].min() < 0.1  # both opaque and clear rays are exercised
 
 
@@ -124,3 +128,32 @@ def test_kept_gradient_buffers_give_each_backward_its_own_gradient():
         for a, b in zip(fresh, reused):
             assert a.abs().max() > 0
             torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sh_degree,saved_samples", [(0, 128), (1, 6)])
+def test_fused_kernel_on_a_sparse_grid_is_the_dense_one_with_empty_vertices(sh_degree, saved_samples, monkeypatch):
+    """Values equal the dense grid whose unallocated vertices hold the empty vertex's values; each
+    allocated row's gradient is its vertex's; the empty row (a constant) gets none."""
+    import vitrina.render.fused
+
+    monkeypatch.setattr(vitrina.render.fused, "SAVED_SAMPLES", saved_samples)
+    sparse, dense, keep = sparse_and_masked_dense(r=16, sh_degree=sh_degree)
+    occupancy = OccupancyGrid(dense.box, 8, torch.rand(8, 8, 8, generator=torch.Generator().manual_seed(1)) > 0.2)
+    o, d = random_rays(300, seed=4)
+    results = []
+    for field in (sparse, dense):
+        out = render_rays_fused(field, o * 1.5, d, 0.03, occupancy, torch.tensor([0.2, 0.5, 0.9]), early_stop=1e-2)
+        loss = (out["rgb"] * torch.tensor([0.3, -0.7, 0.2])).sum() + 0.1 * out["depth"].sum() + out["opacity"].sum()
+        (loss + out["distortion"].sum()).backward()
+        results.append(out)
+    for key in ("rgb", "depth", "opacity", "distortion"):
+        torch.testing.assert_close(results[0][key], results[1][key], atol=2e-5, rtol=1e-4)
+    assert results[1]["opacity"].max() > 0.5 and results[1]["opacity"].min() < 0.1
+    rows = sparse.vertices
+    for a, b in ((sparse.density.grad, dense.density.grad), (sparse.colour.grad, dense.colour.grad)):
+        assert torch.all(a[0] == 0) and b[rows].abs().max() > 0
+        torch.testing.assert_close(a[1:], b[rows], atol=2e-5, rtol=1e-4)
+    # and the PyTorch path (trilinear through the index) renders the sparse grid the same
+    with torch.no_grad():
+        slow = render_rays(sparse, o * 1.5, d, 0.03, occupancy, torch.tensor([0.2, 0.5, 0.9]), early_stop=1e-2)
+    torch.testing.assert_close(slow["rgb"], results[0]["rgb"].detach(), atol=2e-5, rtol=1e-4)

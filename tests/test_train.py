@@ -131,6 +131,31 @@ def test_growth_carries_the_optimiser_moments(small_scene):
     assert int(trainer.optimizer.state[trainer.field.density]["step"]) == 5
 
 
+def test_sparse_growth_allocates_near_the_surface_and_keeps_the_image(small_scene):
+    """Growing once occupancy is known allocates only vertices near occupied cells; the image stays
+    what the dense growth gives, and training goes on with the empty vertex held constant."""
+    import copy
+
+    import torch
+
+    trainer = _trainer(small_scene, occupancy_warmup=60, occupancy_every=20)
+    for _ in range(80):
+        trainer._train_step(0.05)
+    dense = copy.deepcopy(trainer)  # (two trainers would differ: open3d's Poisson is not deterministic)
+    dense.config.sparse = False
+    occupied = trainer.occupancy.fraction
+    trainer.grow(64)
+    dense.grow(64)
+    assert trainer.field.sparse and not dense.field.sparse
+    allocated = (len(trainer.field.density) - 1) / 64 ** 3
+    assert occupied < allocated < 0.6, (allocated, occupied)  # the occupied cells and a margin
+    assert psnr(trainer.render_frame(0), dense.render_frame(0)) > 60.0
+    for _ in range(10):
+        record = trainer._train_step(0.05)
+    assert np.isfinite(record["loss"]) and trainer.field.sparse
+    assert torch.all(trainer.optimizer.state[trainer.field.density]["exp_avg"][0] == 0)
+
+
 def test_box_around_the_points_lets_the_field_hold_the_room(small_scene):
     """A room's walls lie outside the scene box: only a field box around the sparse points can hold them
     (the environment map is at infinity, so walls it explains smear in views it was not fitted on)."""

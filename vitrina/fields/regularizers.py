@@ -25,13 +25,42 @@ def _tv(grid, grad, r, voxels, weight):
     return loss * scale
 
 
+@njit(fastmath=True, cache=True)
+def _tv_sparse(grid, grad, r, index, vertices, rows, scale):
+    """:func:`_tv` of a sparse grid on its ``rows`` (``vertices``: each row's flat vertex): rows on a
+    far face of the grid (not a voxel's low corner) add nothing, nor pairs with an unallocated neighbour
+    (row 0, the constant empty vertex)."""
+    loss = 0.0
+    c = grid.shape[1]
+    for k in range(rows.shape[0]):
+        a = rows[k]
+        v = vertices[a - 1]
+        if v // (r * r) == r - 1 or (v // r) % r == r - 1 or v % r == r - 1:
+            continue
+        for off in (r * r, r, 1):
+            b = index[v + off]
+            if b == 0:
+                continue
+            for ch in range(c):
+                diff = grid[b, ch] - grid[a, ch]
+                loss += diff * diff
+                grad[a, ch] -= 2.0 * scale * diff
+                grad[b, ch] += 2.0 * scale * diff
+    return loss * scale
+
+
 TV_BLOCK = 16  # voxels along z per sampled block
 
 
 def add_tv_grad(param: torch.nn.Parameter, resolution: int, n_voxels: int, weight: float,
-                generator: torch.Generator | None = None) -> float:
+                generator: torch.Generator | None = None, index: torch.Tensor | None = None,
+                vertices: torch.Tensor | None = None) -> float:
     """Total variation of ``param: (R^3, C)`` on ``n_voxels`` random voxels; adds ``d(weight * tv)``
     to ``param.grad`` and returns the weighted loss (for logging).
+
+    A sparse grid (``param (M + 1, C)`` rows, ``index (R^3,)`` int32, ``vertices (M,)`` the flat vertex
+    of rows 1..M): the voxels are drawn from the allocated ones only and weighted M / (R-1)^3 each, so
+    the expectation is the dense grid's TV without the pairs that reach an unallocated vertex.
 
     The voxels come in random blocks of ``TV_BLOCK`` consecutive ones along z (the fastest axis): the
     same expectation as single random voxels, and a block's neighbours share cache lines, so the
@@ -39,6 +68,18 @@ def add_tv_grad(param: torch.nn.Parameter, resolution: int, n_voxels: int, weigh
     if weight == 0 or n_voxels == 0:
         return 0.0
     r = resolution
+    if param.grad is None:
+        param.grad = torch.zeros_like(param)
+    if index is not None:
+        m = len(vertices)
+        b = min(TV_BLOCK, m)
+        blocks = max(1, n_voxels // b)
+        # blocks of consecutive rows (mostly consecutive z), uniform over rows 1..m as z is below
+        rows = torch.randint(2 - b, m + 1, (blocks, 1), generator=generator) + torch.arange(b)
+        rows = rows[(rows >= 1) & (rows <= m)].numpy().astype(np.int64)
+        scale = weight * m / (r - 1) ** 3 / max(len(rows), 1)
+        return float(_tv_sparse(param.detach().numpy(), param.grad.numpy(), r, index.numpy(),
+                                vertices.numpy(), rows, scale))
     b = min(TV_BLOCK, r - 1)
     blocks = max(1, n_voxels // b)
     ij = torch.randint(0, r - 1, (blocks, 2), generator=generator)  # all +1 neighbours exist
@@ -47,6 +88,4 @@ def add_tv_grad(param: torch.nn.Parameter, resolution: int, n_voxels: int, weigh
     z = torch.randint(1 - b, r - 1, (blocks, 1), generator=generator) + torch.arange(b)
     inside = (z >= 0) & (z <= r - 2)
     voxels = ((ij[:, :1] * r + ij[:, 1:]) * r + z)[inside].numpy()
-    if param.grad is None:
-        param.grad = torch.zeros_like(param)
     return float(_tv(param.detach().numpy(), param.grad.numpy(), r, voxels.astype(np.int64), weight))

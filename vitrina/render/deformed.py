@@ -32,8 +32,8 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from vitrina.render.fused import (N_OUT, _basis, _corners, _d_raw, _lookup, _occupied, _weights, background_grad,
-                                  grid_grad_buffers, sum_grid_grads)
+from vitrina.render.fused import (N_LINEAR, _basis, _corners, _d_raw, _lookup, _occupied, _rows, _weights,
+                                  background_grad, grid_grad_buffers, sum_grid_grads)
 from vitrina.render.sampling import OccupancyGrid, ray_box
 from vitrina.render.views import image_from_rays
 
@@ -138,6 +138,8 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
     before the transmittance fell below ``thr``) or backward (the first ``used[ray]`` samples'
     gradients) of one ray."""
     corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    no_index = np.empty(0, np.int32)  # the canonical grid is dense
+    rows = np.empty(8, np.int64)
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
     ncoef = (degree + 1) * (degree + 1)
@@ -149,7 +151,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
     _basis(dirs[ray, 0], dirs[ray, 1], dirs[ray, 2], degree, basis)
     sx, sy, sz = (r - 1) / bsize[0], (r - 1) / bsize[1], (r - 1) / bsize[2]
     trans = 1.0
-    acc = np.zeros(N_OUT, np.float32)
+    acc = np.zeros(N_LINEAR, np.float32)
     end = starts[ray] + used[ray] if backward else starts[ray + 1]
     count = 0
     for j in range(starts[ray], end):
@@ -158,7 +160,8 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
         px, py, pz = points[j, 0], points[j, 1], points[j, 2]
         base, fx, fy, fz = _corners(px, py, pz, bmin, bsize, r)
         _weights(fx, fy, fz, w)
-        x = _lookup(density, colour, base, corner_off, w, basis, ncoef, shift, coef, rgb)
+        _rows(base, corner_off, no_index, rows)
+        x = _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb)
         for ch in range(3):
             col[ch] = rgb[ch] * gain[ray, ch] if inside[j] else rgb[ch]
         sigma = x if x > 20.0 else math.log1p(math.exp(x))
@@ -209,7 +212,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
     if not backward:
         for ch in range(3):
             acc[ch] += trans * bg[ray, ch]
-        for k in range(N_OUT):
+        for k in range(N_LINEAR):
             out[ray, k] = acc[k]
         used[ray] = count
 
@@ -217,7 +220,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
 @njit(parallel=True, cache=True)
 def _forward(starts, points, ts, inside, dirs, gain, density, colour, r, degree, bmin, bsize, step, shift, thr,
              bg, out, used):
-    dummy_g = np.zeros((1, N_OUT), np.float32)
+    dummy_g = np.zeros((1, N_LINEAR), np.float32)
     dummy_d = np.zeros(1, np.float32)
     dummy_c = np.zeros((1, 1), np.float32)
     dummy_p = np.zeros((1, 3), np.float32)
@@ -249,7 +252,7 @@ def _kernel_args(args, density, colour, points, gain):
 
 def _composite(args, density, colour, points, gain, background) -> tuple[np.ndarray, np.ndarray]:
     n = len(args["samples"].starts) - 1
-    out, used = np.zeros((n, N_OUT), np.float32), np.zeros(n, np.int64)
+    out, used = np.zeros((n, N_LINEAR), np.float32), np.zeros(n, np.int64)
     bg = np.ascontiguousarray(background.detach().numpy(), np.float32)
     _forward(*_kernel_args(args, density, colour, points, gain), bg, out, used)
     return out, used

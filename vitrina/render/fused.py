@@ -10,7 +10,10 @@ once and keep the chain rule in registers. Tests hold it to the PyTorch path, va
 The gradient of one ray's outputs ``o = (rgb, depth, opacity)`` with respect to sample i's density is
 ``delta * (T_{i+1} v_i - (o - A_i))`` with ``v_i = (rgb_i, t_i, 1)`` and ``A_i`` the outputs
 composited up to and including sample i (the classic Plenoxels identity), so the backward pass
-needs only the forward outputs and one more front-to-back march.
+needs only the forward outputs and one more front-to-back march. The distortion
+``L = sum_ij w_i w_j |t_i - t_j| + sum_i w_i^2 delta / 3`` has the same form with ``v_i = g_i = dL/dw_i``
+(from the running sums of w and w t and the ray's totals, its depth and opacity) and ``L - A_i`` the
+rest of ``sum_k g_k w_k / 2 = L``.
 """
 from __future__ import annotations
 
@@ -24,7 +27,8 @@ from numba import njit, prange
 from vitrina.fields.grid import SH_RATIO
 from vitrina.render.sampling import OccupancyGrid, ray_box
 
-N_OUT = 5  # rgb, depth, opacity
+N_LINEAR = 5  # the outputs that are sums of per-sample terms: rgb, depth, opacity
+N_OUT = 6  # and Mip-NeRF 360's distortion
 # samples per ray the forward records for the backward (36 bytes each; a 4096-ray batch: 19 MB);
 # rays with more are re-marched
 SAVED_SAMPLES = 128
@@ -70,17 +74,28 @@ def _basis(dx, dy, dz, degree, basis):
         basis[3] = -SH_RATIO * dx
 
 
+@njit(inline="always", cache=True)
+def _rows(base, corner_off, index, rows):
+    """The 8 corners' rows of density and colour: their flat vertex indices, or through a sparse
+    grid's ``index`` (an empty ``index``: the grid is dense)."""
+    for c in range(8):
+        rows[c] = base + corner_off[c]
+    if index.shape[0]:
+        for c in range(8):
+            rows[c] = index[rows[c]]
+
+
 @njit(inline="always", fastmath=True, cache=True)
-def _lookup(density, colour, base, corner_off, w, basis, ncoef, shift, coef, rgb):
+def _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb):
     """One sample's trilinear lookup: returns its raw density plus ``shift`` (the softplus input) and
     writes its rgb (sigmoid of the SH-weighted colour coefficients) into ``rgb``; ``coef``: scratch."""
     raw = 0.0
     for c in range(8):
-        raw += w[c] * density[base + corner_off[c]]
+        raw += w[c] * density[rows[c]]
     for j in range(3 * ncoef):
         coef[j] = 0.0
     for c in range(8):
-        idx = base + corner_off[c]
+        idx = rows[c]
         for j in range(3 * ncoef):
             coef[j] += w[c] * colour[idx, j]
     for ch in range(3):
@@ -99,20 +114,36 @@ def _d_raw(gr, total, acc, rgb, t, x, trans_next, step):
     # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
     gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
     grest = 0.0
-    for j in range(N_OUT):
+    for j in range(N_LINEAR):
         grest += gr[j] * (total[j] - acc[j])
     d_sigma = step * (trans_next * gv - grest)
     return d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
 
 
+@njit(inline="always", fastmath=True, cache=True)
+def _distortion_term(t, weight, step, w_before, wt_before, acc):
+    """Sample i's share of the distortion (``w_before``, ``wt_before``: sum of w and w t before it)."""
+    return 2.0 * weight * (t * w_before - wt_before) + weight * weight * step / 3.0
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def _d_distortion(gr, total, acc, t, weight, trans_next, step, w_before, wt_before, half_g_acc):
+    """d (gr[5] * distortion) / d sigma_i, and the running ``sum_k<=i g_k w_k / 2`` (``acc``: the linear
+    outputs composited up to and including sample i, ``total`` the ray's)."""
+    g = 2.0 * (t * w_before - wt_before + (total[3] - acc[3]) - t * (total[4] - acc[4])) + 2.0 / 3.0 * weight * step
+    half_g_acc += 0.5 * g * weight
+    return gr[5] * step * (trans_next * g - 2.0 * (total[5] - half_g_acc)), half_g_acc
+
+
 @njit(fastmath=True, cache=True)
-def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og,
+def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ, og,
            step, shift, thr, bg, out, grad_out, grad_density, grad_colour, backward, saved_base, saved):
     """Forward (``backward=False``: writes ``out[ray]``) or backward (accumulates gradients) of one ray.
 
     The forward also records its first ``saved.shape[1]`` samples (corner index; fx, fy, fz, raw
     density, rgb, t) so that the backward can replay them (:func:`_replay`) instead of re-marching."""
     corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    rows = np.empty(8, np.int64)
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
     ncoef = (degree + 1) * (degree + 1)
@@ -125,6 +156,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
     n_steps = int(math.ceil((tf - tn) / step)) if tf > tn else 0
     trans = 1.0
     acc = np.zeros(N_OUT, np.float32)
+    half_g = 0.0  # backward: the distortion's running sum_k g_k w_k / 2
     count = 0
     for k in range(n_steps):
         t = tn + (k + offsets[ray]) * step
@@ -137,7 +169,8 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
             break
         base, fx, fy, fz = _corners(px, py, pz, bmin, bsize, r)
         _weights(fx, fy, fz, w)
-        x = _lookup(density, colour, base, corner_off, w, basis, ncoef, shift, coef, rgb)
+        _rows(base, corner_off, index, rows)
+        x = _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb)
         sigma = x if x > 20.0 else math.log1p(math.exp(x))
         if not backward and count < saved.shape[1]:
             saved_base[ray, count] = base
@@ -148,14 +181,17 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
         weight = trans * alpha
         trans_next = trans * (1.0 - alpha)
         count += 1
+        w_before, wt_before = acc[4], acc[3]
+        if not backward:
+            acc[5] += _distortion_term(t, weight, step, w_before, wt_before, acc)
         acc[0] += weight * rgb[0]
         acc[1] += weight * rgb[1]
         acc[2] += weight * rgb[2]
         acc[3] += weight * t
         acc[4] += weight
         if backward:
-            _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, base, corner_off,
-                        basis, ncoef, grad_density, grad_colour)
+            half_g = _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, rows, basis,
+                                 ncoef, grad_density, grad_colour, w_before, wt_before, half_g)
         trans = trans_next
     if not backward:
         for ch in range(3):
@@ -166,25 +202,29 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degre
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, base, corner_off, basis, ncoef,
-                grad_density, grad_colour):
-    """Add one sample's share of the gradient (``acc``: outputs composited up to and including it)."""
-    d_raw = _d_raw(gr, total, acc, rgb, t, x, trans_next, step)
+def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, rows, basis, ncoef,
+                grad_density, grad_colour, w_before, wt_before, half_g):
+    """Add one sample's share of the gradient (``acc``: outputs composited up to and including it);
+    returns the distortion's running sum (see :func:`_d_distortion`)."""
+    d_dist, half_g = _d_distortion(gr, total, acc, t, weight, trans_next, step, w_before, wt_before, half_g)
+    d_raw = _d_raw(gr, total, acc, rgb, t, x, trans_next, step) + d_dist / (1.0 + math.exp(-x))
     for c in range(8):
-        grad_density[base + corner_off[c]] += w[c] * d_raw
+        grad_density[rows[c]] += w[c] * d_raw
     for ch in range(3):
         d_logit = gr[ch] * weight * rgb[ch] * (1.0 - rgb[ch])
         for j in range(ncoef):
             d_coef = d_logit * basis[j]
             for c in range(8):
-                grad_colour[base + corner_off[c], ch * ncoef + j] += w[c] * d_coef
+                grad_colour[rows[c], ch * ncoef + j] += w[c] * d_coef
+    return half_g
 
 
 @njit(fastmath=True, cache=True)
-def _replay(ray, dirs, r, degree, step, out, grad_out, grad_density, grad_colour, count, saved_base, saved):
+def _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density, grad_colour, count, saved_base, saved):
     """The backward of one ray from the samples its forward recorded: the same arithmetic as
     :func:`_march` without the march (empty-space steps, occupancy tests, 32 gathers per sample)."""
     corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    rows = np.empty(8, np.int64)
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
     ncoef = (degree + 1) * (degree + 1)
@@ -192,39 +232,42 @@ def _replay(ray, dirs, r, degree, step, out, grad_out, grad_density, grad_colour
     _basis(dirs[ray, 0], dirs[ray, 1], dirs[ray, 2], degree, basis)
     trans = 1.0
     acc = np.zeros(N_OUT, np.float32)
+    half_g = 0.0
     for k in range(count):
         rec = saved[ray, k]
         base, x, t = saved_base[ray, k], rec[3], rec[7]
         _weights(rec[0], rec[1], rec[2], w)
+        _rows(base, corner_off, index, rows)
         rgb[0], rgb[1], rgb[2] = rec[4], rec[5], rec[6]
         sigma = x if x > 20.0 else math.log1p(math.exp(x))
         alpha = 1.0 - math.exp(-sigma * step)
         weight = trans * alpha
         trans_next = trans * (1.0 - alpha)
+        w_before, wt_before = acc[4], acc[3]
         acc[0] += weight * rgb[0]
         acc[1] += weight * rgb[1]
         acc[2] += weight * rgb[2]
         acc[3] += weight * t
         acc[4] += weight
-        _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, base, corner_off, basis,
-                    ncoef, grad_density, grad_colour)
+        half_g = _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, rows, basis,
+                             ncoef, grad_density, grad_colour, w_before, wt_before, half_g)
         trans = trans_next
 
 
 @njit(parallel=True, cache=True)
-def _forward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og, step,
+def _forward(origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ, og, step,
              shift, thr, bg, out, counts, saved_base, saved):
     dummy_g = np.zeros((1, N_OUT), np.float32)
     dummy_d = np.zeros(1, np.float32)
     dummy_c = np.zeros((1, 1), np.float32)
     for ray in prange(origins.shape[0]):
-        counts[ray] = _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin,
+        counts[ray] = _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin,
                              bsize, occ, og, step, shift, thr, bg, out, dummy_g, dummy_d, dummy_c, False,
                              saved_base, saved)
 
 
 @njit(parallel=True, cache=True)
-def _backward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ, og, step,
+def _backward(origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ, og, step,
               shift, thr, bg, out, grad_out, grad_density, grad_colour, counts, saved_base, saved):
     """Rays split into one contiguous chunk per buffer; each chunk accumulates into its own buffer.
     A ray whose samples were all recorded is replayed, a longer one re-marched."""
@@ -233,10 +276,10 @@ def _backward(origins, dirs, t_near, t_far, offsets, density, colour, r, degree,
     for chunk in prange(n_chunks):
         for ray in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
             if counts[ray] <= saved.shape[1]:
-                _replay(ray, dirs, r, degree, step, out, grad_out, grad_density[chunk], grad_colour[chunk],
+                _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density[chunk], grad_colour[chunk],
                         counts[ray], saved_base, saved)
             else:
-                _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, r, degree, bmin, bsize, occ,
+                _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ,
                        og, step, shift, thr, bg, out, grad_out, grad_density[chunk], grad_colour[chunk], True,
                        saved_base, saved)
 
@@ -267,6 +310,9 @@ class _FusedRender(torch.autograd.Function):
         _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c, ctx.counts,
                   *ctx.saved)
         grads = sum_grid_grads(grad_d, grad_c, density, clear=buffers is not None)
+        if len(ctx.args["index"]):  # a sparse grid's row 0 is the empty vertex, a constant
+            grads[0][0] = 0.0
+            grads[1][0] = 0.0
         if buffers is not None:
             buffers.dirty = False
         return (*grads, background_grad(grad_out, ctx.out), None)
@@ -335,7 +381,7 @@ def background_grad(grad_out: torch.Tensor, out: np.ndarray) -> torch.Tensor:
 
 def _kernel_args(args, density, colour):
     return (args["origins"], args["dirs"], args["t_near"], args["t_far"], args["offsets"],
-            density.detach().numpy().reshape(-1), colour.detach().numpy(), args["r"], args["degree"],
+            density.detach().numpy().reshape(-1), colour.detach().numpy(), args["index"], args["r"], args["degree"],
             args["bmin"], args["bsize"], args["occ"], args["g"], args["step"], args["shift"], args["thr"])
 
 
@@ -357,7 +403,8 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         "origins": np.ascontiguousarray(origins.numpy(), np.float32),
         "dirs": np.ascontiguousarray(dirs.numpy(), np.float32),
         "t_near": t_near.numpy().astype(np.float32), "t_far": t_far.numpy().astype(np.float32),
-        "offsets": offsets.numpy().astype(np.float32), "r": field.resolution, "degree": field.config.sh_degree,
+        "offsets": offsets.numpy().astype(np.float32), "r": field.resolution,
+        "index": field.index.numpy() if field.sparse else np.empty(0, np.int32), "degree": field.config.sh_degree,
         "bmin": box[0], "bsize": box[1] - box[0], "occ": occ.occupied.reshape(-1).numpy(),
         "g": occ.resolution, "step": float(step), "shift": float(field.config.density_shift),
         "thr": float(early_stop), "gradient_buffers": gradient_buffers,
@@ -368,5 +415,5 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         background = torch.zeros(3)
     background = background.expand(len(origins), 3) if background.dim() == 1 else background
     out, counts = _FusedRender.apply(field.density, field.colour, background, args)
-    return {"rgb": out[:, :3], "depth": out[:, 3], "opacity": out[:, 4],
+    return {"rgb": out[:, :3], "depth": out[:, 3], "opacity": out[:, 4], "distortion": out[:, 5],
             "samples_per_ray": float(counts.float().mean()) if len(counts) else 0.0}

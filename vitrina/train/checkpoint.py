@@ -1,5 +1,6 @@
-"""Field checkpoints: one ``.pt`` file holding the field's config, box, resolution, tensors and the
-occupancy grid, written atomically (temp file + rename) so an interrupted save never corrupts a run."""
+"""Field checkpoints: one ``.pt`` file holding the field's config, box, resolution, tensors (a sparse
+grid's compact rows and its index) and the occupancy grid, written atomically (temp file + rename) so an
+interrupted save never corrupts a run."""
 from __future__ import annotations
 
 import os
@@ -26,6 +27,7 @@ def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = N
         "resolution": field.resolution,
         "density": field.density.detach().clone(),
         "colour": field.colour.detach().clone(),
+        "index": None if field.index is None else field.index.clone(),
         "occupancy": None if occupancy is None else occupancy.occupied.clone(),
         "extra": extra or {},
     }
@@ -35,8 +37,9 @@ def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = N
     return path
 
 
-def load_field(path: Path) -> tuple[GridField, OccupancyGrid | None, dict]:
-    """A saved field (``path``: a ``.pt`` file, or a run folder whose ``checkpoints/field.pt`` it reads)."""
+def load_field(path: Path, sparse: bool = False) -> tuple[GridField, OccupancyGrid | None, dict]:
+    """A saved field (``path``: a ``.pt`` file, or a run folder whose ``checkpoints/field.pt`` it reads).
+    A sparse grid comes back dense (what baking, export and rendering read) unless ``sparse`` (a resume)."""
     path = Path(path)
     if path.is_dir():
         path = path / "checkpoints" / "field.pt"
@@ -48,10 +51,17 @@ def load_field(path: Path) -> tuple[GridField, OccupancyGrid | None, dict]:
         raise VitrinaError(f"cannot read checkpoint {path}: {exc}") from None
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION or state.get("kind") != "grid":
         raise VitrinaError(f"{path} is not a vitrina field checkpoint of version {CHECKPOINT_VERSION}")
-    field = GridField(GridFieldConfig(**state["config"]), state["box"], resolution=state["resolution"])
-    with torch.no_grad():
-        field.density.copy_(state["density"])
-        field.colour.copy_(state["colour"])
+    r, index = state["resolution"], state.get("index")
+    rows = r ** 3 if index is None else int(index.max()) + 1
+    if (index is not None and index.shape != (r ** 3,)) or state["density"].shape[0] != rows:
+        raise VitrinaError(f"{path} is damaged: its tensors do not fit a {r}^3 grid")
+    field = GridField(GridFieldConfig(**state["config"]), state["box"], resolution=1)
+    field.resolution = r
+    field.density = torch.nn.Parameter(state["density"])
+    field.colour = torch.nn.Parameter(state["colour"])
+    field.index = index
+    if not sparse:
+        field = field.densified()
     occupancy = None
     if state["occupancy"] is not None:
         occupancy = OccupancyGrid(state["box"], state["occupancy"].shape[0], state["occupancy"])

@@ -55,6 +55,8 @@ class DynamicTrainConfig(TrainConfig):
     tv_density: float = 6e-4
     tv_colour: float = 6e-3
     anneal: float = 0.0
+    # the deformed kernel (render.deformed) reads dense canonical grids; at 104^3 they are small anyway
+    sparse: bool = False
     # a coarser end than the static default: 104^3 x 4 channels keeps the whole object (grid + Δ) under
     # 5 M parameters (the paper's 5 M against DyNeRF's 100 M+); 160^3 would be 16.4 M. Growing sooner
     # ((0.1, 72), (0.25, 104)) measured worse: collision 24.21 vs 24.57 dB at 1200 steps, lr 0.1

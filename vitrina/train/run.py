@@ -122,7 +122,7 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
     for note in trainer.notes:
         log(note)
     if resume and (out / "checkpoints" / "trainer.pt").exists():
-        field, occupancy, _ = load_field(out)
+        field, occupancy, _ = load_field(out, sparse=True)
         trainer.load_state(field, occupancy, torch.load(out / "checkpoints" / "trainer.pt", weights_only=False))
         log(f"resumed at step {trainer.step} ({trainer.elapsed:.0f} s trained)")
     metrics = open(out / "metrics.jsonl", "a")

@@ -117,6 +117,10 @@ class TrainConfig:
     # environment map explaining everything, vs 18.19 without the entropy; starting it at 20 % or 40 %
     # of the budget instead: 18.24, 17.95)
     opacity_entropy: float | None = None
+    # + distortion * the mean over rays of Mip-NeRF 360's distortion (sum_ij w_i w_j |t_i - t_j| +
+    # sum_i w_i^2 delta / 3, in units of the box's extent): a ray's weight gathered at one depth, not
+    # spread into fog in front of and behind the surface
+    distortion: float = 0.0
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
@@ -177,6 +181,14 @@ class TrainConfig:
     init_density: float = 6.0
     shrink_box: bool = True  # at each growth stage, fit the box to the occupied cells
     shrink_margin: int = 2  # cells of margin around them
+    # at each growth stage once occupancy is known, allocate only the grid vertices within
+    # `sparse_margin` occupancy cells of an occupied one (the rest share one constant empty vertex):
+    # Adam, the gradient buffers and TV then cost what the surface's neighbourhood costs, not R^3.
+    # lego-20 grown to 160^3 after 1500 steps: 40 % of the vertices, median step 118.5 vs 135 ms (one
+    # thread), the growth itself 2.5 vs 11.6 s. (A shell of 1 voxel around the vertices whose alpha
+    # passes occupancy_alpha allocates 24 %, but its steps took 165 ms; not pursued.)
+    sparse: bool = True
+    sparse_margin: int = 1
     seed: int = 0
 
 
@@ -362,7 +374,8 @@ class Trainer:
         """Next coarse-to-fine stage: shrink the box to the occupied cells (plus a margin of
         ``shrink_margin`` cells) once occupancy is known, and resample the grid finer inside it."""
         box = self.field.box.clone()
-        if self.config.shrink_box and self.step >= self.config.occupancy_warmup and self.occupancy.occupied.any():
+        occupancy_known = self.step >= self.config.occupancy_warmup and bool(self.occupancy.occupied.any())
+        if self.config.shrink_box and occupancy_known:
             cells = self.occupancy.occupied.nonzero()
             g, m = self.occupancy.resolution, self.config.shrink_margin
             lo = (cells.min(0).values - m).clamp(min=0).float() / g
@@ -371,7 +384,8 @@ class Trainer:
             box = torch.stack([self.occupancy.box[0] + lo * size, self.occupancy.box[0] + hi * size])
         moments = {name: self.optimizer.state.get(getattr(self.field, name), {}) for name in ("density", "colour")}
         envmap_state = {p: self.optimizer.state[p] for p in self.envmap.parameters()} if self.envmap else {}
-        carry = self.field.resample(box, resolution)
+        keep = self._vertices_near_occupied(box, resolution) if self.config.sparse and occupancy_known else None
+        carry = self.field.resample(box, resolution, keep)
         self.box = self.field.box.clone()
         if self.rays.depth is not None:
             self._drop_unreachable_depth()
@@ -388,6 +402,25 @@ class Trainer:
                     "step": state["step"].clone(), "exp_avg": carry(state["exp_avg"]),
                     "exp_avg_sq": carry(state["exp_avg_sq"]).clamp_(min=0.0)}
         self.optimizer.state.update(envmap_state)
+
+    def _vertices_near_occupied(self, box: torch.Tensor, resolution: int) -> torch.Tensor:
+        """``(resolution^3,)`` bool: the vertices of a ``resolution^3`` grid over ``box`` that lie within
+        ``sparse_margin`` cells of an occupied cell of the current occupancy grid (outside it: none)."""
+        occ, m = self.occupancy, self.config.sparse_margin
+        near = F.max_pool3d(occ.occupied[None, None].float(), 2 * m + 1, 1, m)[0, 0] > 0
+        g = occ.resolution
+        ticks = torch.linspace(0, 1, resolution)
+        # per axis: the cell (or -1 outside the occupancy box) of each vertex coordinate
+        cells = []
+        for axis in range(3):
+            world = box[0, axis] + ticks * (box[1, axis] - box[0, axis])
+            rel = (world - occ.box[0, axis]) / (occ.box[1, axis] - occ.box[0, axis])
+            cell = (rel * g).floor().long().clamp(0, g - 1)
+            cells.append(torch.where((rel >= 0) & (rel <= 1), cell, -1))
+        cx, cy, cz = cells
+        inside = (cx[:, None, None] >= 0) & (cy[None, :, None] >= 0) & (cz[None, None, :] >= 0)
+        keep = near[cx.clamp(min=0)][:, cy.clamp(min=0)][:, :, cz.clamp(min=0)] & inside
+        return keep.reshape(-1)
 
     def _make_optimizer(self):
         cfg = self.config
@@ -520,6 +553,8 @@ class Trainer:
         else:
             appearance = per_ray.mean()
         loss = beta * appearance + gamma * self._opacity_entropy(out["opacity"])
+        if cfg.distortion > 0:
+            loss = loss + gamma * cfg.distortion * out["distortion"][:n].mean() / self.extent
         geometry = 0.0
         if depth_idx is not None:
             c = rays.depth_confidence[depth_idx]
@@ -531,9 +566,10 @@ class Trainer:
             self.initial_loss = mse  # the ablation's "loss at step 0" (photometric MSE), with or without init
         self.optimizer.zero_grad(set_to_none=True)  # the kernel's gradient becomes .grad, no copy
         loss.backward()
-        r = self.field.resolution
-        tv = add_tv_grad(self.field.density, r, cfg.tv_voxels, gamma * cfg.tv_density, self.generator)
-        tv += add_tv_grad(self.field.colour, r, cfg.tv_voxels, gamma * cfg.tv_colour, self.generator)
+        f, r = self.field, self.field.resolution
+        sparse = (f.index, f.vertices) if f.sparse else (None, None)
+        tv = add_tv_grad(f.density, r, cfg.tv_voxels, gamma * cfg.tv_density, self.generator, *sparse)
+        tv += add_tv_grad(f.colour, r, cfg.tv_voxels, gamma * cfg.tv_colour, self.generator, *sparse)
         self.optimizer.step()
         self.step += 1
         if self.step >= cfg.occupancy_warmup and self.step % cfg.occupancy_every == 0:
