@@ -179,7 +179,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
         if not backward:
             continue
         gr = grad_out[ray]
-        d_raw = _d_raw(gr, out[ray], acc, col, t, x, trans_next, step)
+        d_raw = _d_raw(gr, out[ray], acc, col, t, x, trans_next, step, 0.0)
         for ch in range(3):
             g = gain[ray, ch] if inside[j] else 1.0
             d_logit = gr[ch] * weight * g * rgb[ch] * (1.0 - rgb[ch])

@@ -107,21 +107,21 @@ def _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb):
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _d_raw(gr, total, acc, rgb, t, x, trans_next, step):
+def _d_raw(gr, total, acc, rgb, t, x, trans_next, step, d_sigma_extra):
     """d loss / d (raw density) of one sample: ``gr`` the ray's output gradient, ``total`` its outputs,
     ``acc`` its outputs composited up to and including the sample, ``rgb`` the sample's colour,
-    ``t`` its distance, ``x`` its softplus input."""
+    ``t`` its distance, ``x`` its softplus input; ``d_sigma_extra``: more d loss / d sigma (the distortion's)."""
     # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
     gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
     grest = 0.0
     for j in range(N_LINEAR):
         grest += gr[j] * (total[j] - acc[j])
-    d_sigma = step * (trans_next * gv - grest)
+    d_sigma = step * (trans_next * gv - grest) + d_sigma_extra
     return d_sigma / (1.0 + math.exp(-x))  # softplus' = sigmoid
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _distortion_term(t, weight, step, w_before, wt_before, acc):
+def _distortion_term(t, weight, step, w_before, wt_before):
     """Sample i's share of the distortion (``w_before``, ``wt_before``: sum of w and w t before it)."""
     return 2.0 * weight * (t * w_before - wt_before) + weight * weight * step / 3.0
 
@@ -183,7 +183,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r
         count += 1
         w_before, wt_before = acc[4], acc[3]
         if not backward:
-            acc[5] += _distortion_term(t, weight, step, w_before, wt_before, acc)
+            acc[5] += _distortion_term(t, weight, step, w_before, wt_before)
         acc[0] += weight * rgb[0]
         acc[1] += weight * rgb[1]
         acc[2] += weight * rgb[2]
@@ -206,8 +206,10 @@ def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, rows, ba
                 grad_density, grad_colour, w_before, wt_before, half_g):
     """Add one sample's share of the gradient (``acc``: outputs composited up to and including it);
     returns the distortion's running sum (see :func:`_d_distortion`)."""
-    d_dist, half_g = _d_distortion(gr, total, acc, t, weight, trans_next, step, w_before, wt_before, half_g)
-    d_raw = _d_raw(gr, total, acc, rgb, t, x, trans_next, step) + d_dist / (1.0 + math.exp(-x))
+    d_dist = 0.0
+    if gr[5] != 0.0:
+        d_dist, half_g = _d_distortion(gr, total, acc, t, weight, trans_next, step, w_before, wt_before, half_g)
+    d_raw = _d_raw(gr, total, acc, rgb, t, x, trans_next, step, d_dist)
     for c in range(8):
         grad_density[rows[c]] += w[c] * d_raw
     for ch in range(3):

@@ -189,6 +189,7 @@ class TrainConfig:
     # passes occupancy_alpha allocates 24 %, but its steps took 165 ms; not pursued.)
     sparse: bool = True
     sparse_margin: int = 1
+    sparse_max_fraction: float = 0.7  # above this fraction allocated the grid stays dense (fern: 99 %)
     seed: int = 0
 
 
@@ -385,6 +386,8 @@ class Trainer:
         moments = {name: self.optimizer.state.get(getattr(self.field, name), {}) for name in ("density", "colour")}
         envmap_state = {p: self.optimizer.state[p] for p in self.envmap.parameters()} if self.envmap else {}
         keep = self._vertices_near_occupied(box, resolution) if self.config.sparse and occupancy_known else None
+        if keep is not None and float(keep.float().mean()) > self.config.sparse_max_fraction:
+            keep = None  # nearly everything is allocated: the index would cost a gather and save nothing
         carry = self.field.resample(box, resolution, keep)
         self.box = self.field.box.clone()
         if self.rays.depth is not None:
