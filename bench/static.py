@@ -128,7 +128,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
             "semantic": config.semantic_weights is not None, "sh_degree": sh_degree,
             "appearance_loss": config.appearance_loss, "alpha_weight": config.alpha_weight,
-            "distortion": config.distortion,
+            "distortion": trainer.distortion,
             "notes": trainer.notes, "psnr": final_psnr, "ssim": final_ssim, "train_s": round(fit["seconds"], 1),
             "steps": fit["steps"], "converged_at": fit["converged_at"], "load_s": round(load_s, 1),
             "loss_step0": trainer.initial_loss, "probes": probes,
@@ -181,7 +181,7 @@ def main() -> None:
                 r["time_to_off_final_s"] = reach
                 print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3} semantic {r['semantic']!s:5} "
                       f"sh {r['sh_degree']} L_app {r['appearance_loss']} alpha {r['alpha_weight']:g} "
-                      f"dist {r['distortion'] if r['distortion'] is not None else 'auto'} "
+                      f"dist {r['distortion']:g} "
                       f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
                       f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
                       f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)

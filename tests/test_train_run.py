@@ -37,8 +37,10 @@ def test_interrupt_saves_and_resume_finishes(data_dir, tmp_path, monkeypatch):
         train_run(data, run, TrainConfig(**SMALL), train_views="0:50:5", log=lambda *_: None)
     saved = json.loads((run / "config.json").read_text())
     assert saved["train_frames"] == list(range(0, 50, 5)) and saved["train"]["max_steps"] == 60
-    state_step = __import__("torch").load(run / "checkpoints" / "trainer.pt", weights_only=False)["step"]
-    assert state_step == 35
+    torch = __import__("torch")
+    assert torch.load(run / "checkpoints" / "trainer.pt", weights_only=False)["step"] == 35
+    # grown at step 30 with occupancy known: the checkpoint (and so the resume) holds a sparse grid
+    assert torch.load(run / "checkpoints" / "field.pt", weights_only=True)["index"] is not None
     monkeypatch.setattr(Trainer, "_train_step", original)
     with pytest.raises(VitrinaError, match="exists"):
         train_run(data, run, TrainConfig(**SMALL), log=lambda *_: None)

@@ -10,10 +10,10 @@ once and keep the chain rule in registers. Tests hold it to the PyTorch path, va
 The gradient of one ray's outputs ``o = (rgb, depth, opacity)`` with respect to sample i's density is
 ``delta * (T_{i+1} v_i - (o - A_i))`` with ``v_i = (rgb_i, t_i, 1)`` and ``A_i`` the outputs
 composited up to and including sample i (the classic Plenoxels identity), so the backward pass
-needs only the forward outputs and one more front-to-back march. The distortion
-``L = sum_ij w_i w_j |t_i - t_j| + sum_i w_i^2 delta / 3`` has the same form with ``v_i = g_i = dL/dw_i``
-(from the running sums of w and w t and the ray's totals, its depth and opacity) and ``L - A_i`` the
-rest of ``sum_k g_k w_k / 2 = L``.
+needs only the forward outputs and one more front-to-back march. Mip-NeRF 360's distortion
+``L = sum_ij w_i w_j |t_i - t_j| + sum_i w_i^2 delta / 3`` (a sixth output) has the same form:
+``v_i = g_i = dL/dw_i`` (from the running sums of w and w t and the ray's depth and opacity) and, in
+place of ``o - A_i``, ``sum_{k>i} g_k w_k``, which is 2L less its running sum (``sum_k g_k w_k = 2L``).
 """
 from __future__ import annotations
 
@@ -287,7 +287,8 @@ def _backward(origins, dirs, t_near, t_far, offsets, density, colour, index, r, 
 
 
 class _FusedRender(torch.autograd.Function):
-    """``(density (R^3, 1), colour (R^3, C), background (N, 3))`` -> ``outputs (N, 5)``, ``samples (N,)``."""
+    """``(density (R^3, 1), colour (R^3, C), background (N, 3))`` -> ``outputs (N, 6)`` (rgb, depth,
+    opacity, distortion), ``samples (N,)``. A sparse grid: ``(M + 1, C)`` rows and ``args["index"]``."""
 
     @staticmethod
     def forward(ctx, density, colour, background, args):

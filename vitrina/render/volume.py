@@ -11,7 +11,8 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
                 occupancy: OccupancyGrid | None = None, background: torch.Tensor | None = None,
                 jitter: bool = False, early_stop: float = 1e-3) -> dict[str, torch.Tensor]:
     """Volume-render unit-length rays ``origins, dirs: (R, 3)`` -> ``rgb (R, 3)``, ``opacity (R,)``,
-    ``depth (R,)`` (distance along the ray, scene units), ``samples_per_ray`` (float).
+    ``depth (R,)`` (distance along the ray, scene units), ``distortion (R,)`` (Mip-NeRF 360's, scene
+    units: :func:`~vitrina.render.composite.composite`), ``samples_per_ray`` (float).
 
     Two passes: density alone (no gradient) finds where each ray's transmittance falls below
     ``early_stop``; density and colour, with gradients, are then evaluated only before that point.

@@ -51,6 +51,7 @@ class DynamicTrainConfig(TrainConfig):
     # lr: deformation 26.70 / 0.946 vs 25.81 / 0.941, collision 26.34 / 0.959 vs 25.60 / 0.962
     density_lr: float | None = 1.0
     opacity_entropy: float = 0.0  # the static default (0.1) is not measured on dynamic scenes
+    distortion: float = 0.0  # nor is the distortion (and the deformed kernel does not compute it)
     # nor are the static defaults' lighter TV and final anneal: the dynamic figures were measured with these
     tv_density: float = 6e-4
     tv_colour: float = 6e-3

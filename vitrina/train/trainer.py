@@ -119,8 +119,13 @@ class TrainConfig:
     opacity_entropy: float | None = None
     # + distortion * the mean over rays of Mip-NeRF 360's distortion (sum_ij w_i w_j |t_i - t_j| +
     # sum_i w_i^2 delta / 3, in units of the box's extent): a ray's weight gathered at one depth, not
-    # spread into fog in front of and behind the surface
-    distortion: float = 0.0
+    # spread into fog in front of and behind the surface. None: 0.1 for an object captured from around
+    # it in front of an environment map (a real capture), else 0. Measured at equal steps, one thread:
+    # DTU-20 (sh 1, 3000 steps) 22.07 dB without, 22.38 at 0.1, 22.03 at 0.3, with 48 / 39 / 32 samples a
+    # ray; at 10 minutes 24.09 (5.6 k steps) -> 24.73 / SSIM 0.944 (7.6 k). lego-20 (constant
+    # background, 4000 steps) 26.22 without, 26.16 at 0.1, 25.72 at 1.0; fern (forward-facing, 3000
+    # steps) 23.60 without, 22.70 at 0.1
+    distortion: float | None = None
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
@@ -245,6 +250,7 @@ class Trainer:
         if self.prior is not None and config.depth_prior:
             self._add_depth_prior()
         self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else self._auto_opacity_entropy()
+        self.distortion = config.distortion if config.distortion is not None else self._auto_distortion()
         self.optimizer = self._make_optimizer()
         self.gradient_buffers = GradientBuffers()
         self.step = 0
@@ -301,6 +307,21 @@ class Trainer:
             self.notes.append("opacity entropy: on")
             return 0.1
         self.notes.append(f"opacity entropy: off ({why})")
+        return 0.0
+
+    def _auto_distortion(self) -> float:
+        """``distortion=None``: 0.1 for an object in front of an environment map, 0 elsewhere (see
+        :class:`TrainConfig`)."""
+        if self.envmap is None:
+            why = "constant background"
+        elif self.forward_facing:
+            why = "forward-facing capture"
+        elif self.config.box == "points":
+            why = "the box holds the whole scene"
+        else:
+            self.notes.append("distortion: on")
+            return 0.1
+        self.notes.append(f"distortion: off ({why})")
         return 0.0
 
     def _field_box(self, points) -> torch.Tensor:
@@ -556,8 +577,8 @@ class Trainer:
         else:
             appearance = per_ray.mean()
         loss = beta * appearance + gamma * self._opacity_entropy(out["opacity"])
-        if cfg.distortion > 0:
-            loss = loss + gamma * cfg.distortion * out["distortion"][:n].mean() / self.extent
+        if self.distortion > 0:
+            loss = loss + gamma * self.distortion * out["distortion"][:n].mean() / self.extent
         geometry = 0.0
         if depth_idx is not None:
             c = rays.depth_confidence[depth_idx]
@@ -579,7 +600,8 @@ class Trainer:
             self.update_occupancy()
         return {"loss": loss.item() + tv, "appearance": appearance.item(), "geometry": geometry, "tv": tv,
                 "psnr": -10 * math.log10(max(mse, 1e-10)), "resolution": r,
-                "samples_per_ray": out["samples_per_ray"], "occupied": self.occupancy.fraction, "lr": lr}
+                "samples_per_ray": out["samples_per_ray"], "occupied": self.occupancy.fraction, "lr": lr,
+                "allocated": (len(f.density) - 1) / r ** 3 if f.sparse else 1.0}
 
     def _set_learning_rate(self, lr: float) -> None:
         """``lr`` on colour (and the environment map), scaled per param group (density: ``density_lr``)."""
