@@ -7,21 +7,27 @@ import torch
 from numba import njit
 
 
+@njit(inline="always", fastmath=True, cache=True)
+def _tv_pair(grid, grad, i, j, scale):
+    """The squared difference of rows i and j over all channels; adds its gradient times ``scale``."""
+    loss = 0.0
+    for ch in range(grid.shape[1]):
+        diff = grid[j, ch] - grid[i, ch]
+        loss += diff * diff
+        grad[i, ch] -= 2.0 * scale * diff
+        grad[j, ch] += 2.0 * scale * diff
+    return loss
+
+
 @njit(fastmath=True, cache=True)
 def _tv(grid, grad, r, voxels, weight):
     """Mean over ``voxels`` of the squared differences to the +x, +y, +z neighbours, times ``weight``."""
     loss = 0.0
     scale = weight / voxels.shape[0]
-    c = grid.shape[1]
     for k in range(voxels.shape[0]):
         i = voxels[k]
         for off in (r * r, r, 1):
-            j = i + off
-            for ch in range(c):
-                diff = grid[j, ch] - grid[i, ch]
-                loss += diff * diff
-                grad[i, ch] -= 2.0 * scale * diff
-                grad[j, ch] += 2.0 * scale * diff
+            loss += _tv_pair(grid, grad, i, i + off, scale)
     return loss * scale
 
 
@@ -31,7 +37,6 @@ def _tv_sparse(grid, grad, r, index, vertices, rows, scale):
     far face of the grid (not a voxel's low corner) add nothing, nor pairs with an unallocated neighbour
     (row 0, the constant empty vertex)."""
     loss = 0.0
-    c = grid.shape[1]
     for k in range(rows.shape[0]):
         a = rows[k]
         v = vertices[a - 1]
@@ -39,13 +44,8 @@ def _tv_sparse(grid, grad, r, index, vertices, rows, scale):
             continue
         for off in (r * r, r, 1):
             b = index[v + off]
-            if b == 0:
-                continue
-            for ch in range(c):
-                diff = grid[b, ch] - grid[a, ch]
-                loss += diff * diff
-                grad[a, ch] -= 2.0 * scale * diff
-                grad[b, ch] += 2.0 * scale * diff
+            if b != 0:
+                loss += _tv_pair(grid, grad, a, b, scale)
     return loss * scale
 
 

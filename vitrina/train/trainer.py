@@ -297,32 +297,22 @@ class Trainer:
 
     def _auto_opacity_entropy(self) -> float:
         """``opacity_entropy=None``: 0.1, or 0 where it is off by measurement (see :class:`TrainConfig`)."""
-        if self.forward_facing:
-            why = "forward-facing capture"
-        elif self.config.box == "points":
-            why = "the box holds the whole scene"
-        elif not self.initialised_from_points:
-            why = "no initial surface"
-        else:
-            self.notes.append("opacity entropy: on")
-            return 0.1
-        self.notes.append(f"opacity entropy: off ({why})")
-        return 0.0
+        return self._on_unless("opacity entropy", 0.1, [("forward-facing capture", self.forward_facing),
+                                                         ("the box holds the whole scene", self.config.box == "points"),
+                                                         ("no initial surface", not self.initialised_from_points)])
 
     def _auto_distortion(self) -> float:
         """``distortion=None``: 0.1 for an object in front of an environment map, 0 elsewhere (see
         :class:`TrainConfig`)."""
-        if self.envmap is None:
-            why = "constant background"
-        elif self.forward_facing:
-            why = "forward-facing capture"
-        elif self.config.box == "points":
-            why = "the box holds the whole scene"
-        else:
-            self.notes.append("distortion: on")
-            return 0.1
-        self.notes.append(f"distortion: off ({why})")
-        return 0.0
+        return self._on_unless("distortion", 0.1, [("constant background", self.envmap is None),
+                                                   ("forward-facing capture", self.forward_facing),
+                                                   ("the box holds the whole scene", self.config.box == "points")])
+
+    def _on_unless(self, name: str, value: float, reasons: list[tuple[str, bool]]) -> float:
+        """``value``, or 0 for the first of ``reasons`` (why, applies) that applies; the log says which."""
+        why = next((why for why, applies in reasons if applies), None)
+        self.notes.append(f"{name}: on" if why is None else f"{name}: off ({why})")
+        return value if why is None else 0.0
 
     def _field_box(self, points) -> torch.Tensor:
         """The field's ``(2, 3)`` box for ``config.box`` (see :class:`TrainConfig`)."""
