@@ -101,6 +101,16 @@ class GridField(torch.nn.Module):
         self.index: torch.Tensor | None = None  # sparse: (R^3,) int32 rows of density and colour
         self._vertices: torch.Tensor | None = None
 
+    @classmethod
+    def from_tensors(cls, config: GridFieldConfig, box, resolution: int, density: torch.Tensor,
+                     colour: torch.Tensor, index: torch.Tensor | None = None) -> "GridField":
+        """A field holding these tensors (dense ``(R^3, C)``, or sparse rows with their ``index``)."""
+        field = cls(config, box, resolution=1)  # resolution 1: no R^3 zeros made only to be replaced
+        field.resolution = resolution
+        field.density, field.colour = torch.nn.Parameter(density), torch.nn.Parameter(colour)
+        field.index = index
+        return field
+
     @property
     def vertices(self) -> torch.Tensor:
         """A sparse grid's allocated vertices, ``(M,)`` flat indices: row k + 1 holds vertex ``vertices[k]``."""
@@ -188,12 +198,9 @@ class GridField(torch.nn.Module):
         """This field on a dense grid (itself when it is dense): what checkpoints' readers get."""
         if not self.sparse:
             return self
-        dense = GridField(self.config, self.box, resolution=1)
-        dense.resolution = self.resolution
-        with torch.no_grad():
-            dense.density = torch.nn.Parameter(self.density.detach().index_select(0, self.index))
-            dense.colour = torch.nn.Parameter(self.colour.detach().index_select(0, self.index))
-        return dense
+        return GridField.from_tensors(self.config, self.box, self.resolution,
+                                      self.density.detach().index_select(0, self.index),
+                                      self.colour.detach().index_select(0, self.index))
 
     def dense_density(self) -> torch.Tensor:
         """Density at every grid vertex, ``(R, R, R)``."""

@@ -52,6 +52,14 @@ def _tv_sparse(grid, grad, r, index, vertices, rows, scale):
 TV_BLOCK = 16  # voxels along z per sampled block
 
 
+def _uniform_blocks(lo: int, hi: int, size: int, count: int, generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``count`` random runs of ``size`` consecutive integers, ``(count, size)``, and the mask of those
+    inside ``lo..hi`` (the rest to drop): runs may start before lo and end past hi, so that every integer
+    in lo..hi is covered by exactly ``size`` of the possible starts, i.e. uniformly, like single draws."""
+    values = torch.randint(lo + 1 - size, hi + 1, (count, 1), generator=generator) + torch.arange(size)
+    return values, (values >= lo) & (values <= hi)
+
+
 def add_tv_grad(param: torch.nn.Parameter, resolution: int, n_voxels: int, weight: float,
                 generator: torch.Generator | None = None, index: torch.Tensor | None = None,
                 vertices: torch.Tensor | None = None) -> float:
@@ -74,18 +82,15 @@ def add_tv_grad(param: torch.nn.Parameter, resolution: int, n_voxels: int, weigh
         m = len(vertices)
         b = min(TV_BLOCK, m)
         blocks = max(1, n_voxels // b)
-        # blocks of consecutive rows (mostly consecutive z), uniform over rows 1..m as z is below
-        rows = torch.randint(2 - b, m + 1, (blocks, 1), generator=generator) + torch.arange(b)
-        rows = rows[(rows >= 1) & (rows <= m)].numpy().astype(np.int64)
+        # blocks of consecutive rows (mostly consecutive z of a column), uniform over rows 1..m
+        rows, inside = _uniform_blocks(1, m, b, blocks, generator)
+        rows = rows[inside].numpy().astype(np.int64)
         scale = weight * m / (r - 1) ** 3 / max(len(rows), 1)
         return float(_tv_sparse(param.detach().numpy(), param.grad.numpy(), r, index.numpy(),
                                 vertices.numpy(), rows, scale))
     b = min(TV_BLOCK, r - 1)
     blocks = max(1, n_voxels // b)
     ij = torch.randint(0, r - 1, (blocks, 2), generator=generator)  # all +1 neighbours exist
-    # blocks may start before 0 and end past r - 2 (the part outside is dropped), so that every z is
-    # covered by exactly b of the possible starts: uniform, like single voxels
-    z = torch.randint(1 - b, r - 1, (blocks, 1), generator=generator) + torch.arange(b)
-    inside = (z >= 0) & (z <= r - 2)
+    z, inside = _uniform_blocks(0, r - 2, b, blocks, generator)
     voxels = ((ij[:, :1] * r + ij[:, 1:]) * r + z)[inside].numpy()
     return float(_tv(param.detach().numpy(), param.grad.numpy(), r, voxels.astype(np.int64), weight))

@@ -14,7 +14,8 @@ def composite(density: torch.Tensor, rgb: torch.Tensor, samples, n_rays: int,
 
     Transmittance comes from :func:`optical_depth_before`, a packed per-ray exclusive cumsum.
     Returns ``rgb (R, 3)``, ``opacity (R,)``, ``depth (R,)`` (expected distance; 0 where empty),
-    ``distortion (R,)`` (Mip-NeRF 360's, scene units: :func:`distortion`) and ``weights (S,)``.
+    ``distortion (R,)`` (Mip-NeRF 360's, scene units: ``sum_ij w_i w_j |t_i - t_j| + sum_i w_i^2
+    delta_i / 3``) and ``weights (S,)``.
     """
     ray = samples.ray_indices
     tau = density * (samples.t_ends - samples.t_starts)  # optical thickness of each interval

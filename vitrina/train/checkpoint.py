@@ -55,11 +55,8 @@ def load_field(path: Path, sparse: bool = False) -> tuple[GridField, OccupancyGr
     rows = r ** 3 if index is None else int(index.max()) + 1
     if (index is not None and index.shape != (r ** 3,)) or state["density"].shape[0] != rows:
         raise VitrinaError(f"{path} is damaged: its tensors do not fit a {r}^3 grid")
-    field = GridField(GridFieldConfig(**state["config"]), state["box"], resolution=1)
-    field.resolution = r
-    field.density = torch.nn.Parameter(state["density"])
-    field.colour = torch.nn.Parameter(state["colour"])
-    field.index = index
+    field = GridField.from_tensors(GridFieldConfig(**state["config"]), state["box"], r, state["density"],
+                                   state["colour"], index)
     if not sparse:
         field = field.densified()
     occupancy = None
