@@ -195,8 +195,11 @@ def test_forward_facing_capture_keeps_the_box_off_the_cameras_and_the_entropy_of
 
     auto = _trainer(fern, init_from_points=False, resolution_schedule=((0.0, 16),))
     assert auto.forward_facing and auto.opacity_entropy == 0.0 and auto.distortion == 0.0
-    assert cameras_inside(auto) == 0
-    assert cameras_inside(_trainer(fern, init_from_points=False, box_scale=1.5, resolution_schedule=((0.0, 16),))) > 0
+    assert auto.field.ndc is not None  # by default in NDC (tests/test_ndc.py); in world space:
+    world = _trainer(fern, init_from_points=False, ndc=False, resolution_schedule=((0.0, 16),))
+    assert world.field.ndc is None and cameras_inside(world) == 0
+    assert cameras_inside(_trainer(fern, init_from_points=False, ndc=False, box_scale=1.5,
+                                   resolution_schedule=((0.0, 16),))) > 0
     around = _trainer(small_scene)  # cameras around the product: the entropy stays on
     assert not around.forward_facing and around.opacity_entropy == 0.1
     assert around.envmap is not None and around.distortion == 0.1  # and the distortion: on

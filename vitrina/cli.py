@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--box", choices=["scene", "points"], default="scene",
                        help="the field's box: the scene box (default), or around the sparse points, for a room "
                             "whose walls and floor belong to the scene (e.g. the static side of vitrina compose)")
+    train.add_argument("--no-ndc", action="store_true",
+                       help="a forward-facing capture's field in world space instead of normalised device coordinates "
+                            "(slower and less sharp, but bake, export and compose need it; see README)")
     train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
                        help="1: view-dependent colour (degree-1 spherical harmonics; ~1.8x a step). It pays on glossy "
                             "products (DTU's skull: +2 dB) and loses elsewhere; the asset keeps it (see README)")
@@ -142,7 +145,7 @@ def cmd_train(args) -> int:
     from vitrina.train import TrainConfig
     from vitrina.train.run import train_run
 
-    config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box,
+    config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box, ndc=not args.no_ndc,
                          field=GridFieldConfig(sh_degree=args.sh_degree), **_prior_switches(args.priors))
     summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
                         args.overwrite, args.checkpoint_every, log=_progress_line)

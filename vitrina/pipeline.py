@@ -197,7 +197,10 @@ def _train(chain: Chain) -> dict:
     resume = chain.first_run == "train" and (chain.run_dir / "checkpoints" / "trainer.pt").exists()
     if resume:
         chain.log.message("resuming the interrupted training from its last checkpoint")
-    return train_run(chain.scene, chain.run_dir, chain.config.train, holdout_views=f"::{chain.config.holdout_every}",
+    # the chain bakes an asset, whose voxels are world-space boxes: a forward-facing capture is trained
+    # in world space, not in NDC (TrainConfig.ndc)
+    train = replace(chain.config.train, ndc=False)
+    return train_run(chain.scene, chain.run_dir, train, holdout_views=f"::{chain.config.holdout_every}",
                      resume=resume, overwrite=not resume, log=chain.log.message)
 
 

@@ -48,7 +48,7 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     from vitrina.asset import write_asset
     from vitrina.train.checkpoint import load_field
 
-    field, occupancy, extra = load_field(run)
+    field, occupancy, extra = load_field(run, world_space="be baked")
     note_view_dependent(field, log, kept=config.view_dependent)
     cameras = training_cameras(run, log)
     start = time.perf_counter()

@@ -138,7 +138,7 @@ def load_composition(path: Path) -> tuple[list[PlacedField], dict, float, float,
         spec = json.loads((path / SPEC).read_text())
     except FileNotFoundError:
         raise VitrinaError(f"{path} is not a composition (no {SPEC}); make one with vitrina compose") from None
-    field, occupancy, extra = load_field(Path(spec["static_run"]))
+    field, occupancy, extra = load_field(Path(spec["static_run"]), world_space="be composed")
     dynamic, _ = load_dynamic(Path(spec["dynamic_run"]))
     dynamic.field.only_region = True
     sim = Similarity.from_dict(spec["similarity"])

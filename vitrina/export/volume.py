@@ -75,7 +75,7 @@ def volume_from_run(run: Path, chunk: int = 1 << 20) -> DensityVolume:
     """The field of a run folder (or a field ``.pt``) sampled at its own grid vertices."""
     from vitrina.train.checkpoint import load_field
 
-    field, _, _ = load_field(run)
+    field, _, _ = load_field(run, world_space="be exported")
     r = field.resolution
     box = field.box.numpy().astype(np.float64)
     spacing = (box[1] - box[0]) / (r - 1)

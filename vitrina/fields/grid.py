@@ -100,15 +100,18 @@ class GridField(torch.nn.Module):
         self.colour = torch.nn.Parameter(torch.zeros(self.resolution ** 3, config.channels - 1))
         self.index: torch.Tensor | None = None  # sparse: (R^3,) int32 rows of density and colour
         self._vertices: torch.Tensor | None = None
+        # vitrina.render.ndc.NDC, or None: the box, the grid and its densities are in NDC and every ray is
+        # mapped there before it is marched (a forward-facing capture); None: world space
+        self.ndc = None
 
     @classmethod
     def from_tensors(cls, config: GridFieldConfig, box, resolution: int, density: torch.Tensor,
-                     colour: torch.Tensor, index: torch.Tensor | None = None) -> "GridField":
+                     colour: torch.Tensor, index: torch.Tensor | None = None, ndc=None) -> "GridField":
         """A field holding these tensors (dense ``(R^3, C)``, or sparse rows with their ``index``)."""
         field = cls(config, box, resolution=1)  # resolution 1: no R^3 zeros made only to be replaced
         field.resolution = resolution
         field.density, field.colour = torch.nn.Parameter(density), torch.nn.Parameter(colour)
-        field.index = index
+        field.index, field.ndc = index, ndc
         return field
 
     @property
@@ -200,7 +203,7 @@ class GridField(torch.nn.Module):
             return self
         return GridField.from_tensors(self.config, self.box, self.resolution,
                                       self.density.detach().index_select(0, self.index),
-                                      self.colour.detach().index_select(0, self.index))
+                                      self.colour.detach().index_select(0, self.index), ndc=self.ndc)
 
     def dense_density(self) -> torch.Tensor:
         """Density at every grid vertex, ``(R, R, R)``."""

@@ -18,6 +18,10 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
     ``early_stop``; density and colour, with gradients, are then evaluated only before that point.
     On opaque products this removes most samples behind the first surface.
     """
+    world = None
+    if field.ndc is not None:  # a forward-facing capture's field lives in NDC
+        world = origins, dirs
+        origins, dirs = field.ndc.rays(origins, dirs)
     samples = sample_rays(origins, dirs, field.box, step, occupancy, jitter=jitter)
     if early_stop > 0 and len(samples):
         with torch.no_grad():
@@ -27,5 +31,9 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
     density = field.query_density(points)
     rgb = field.query_rgb(points, dirs[samples.ray_indices])
     out = composite(density, rgb, samples, len(origins), background)
+    if world is not None:
+        from vitrina.render.fused import ndc_depth_to_world
+
+        out["depth"] = ndc_depth_to_world(field.ndc, *world, out["depth"], out["opacity"])
     out["samples_per_ray"] = len(samples) / max(len(origins), 1)
     return out

@@ -12,6 +12,7 @@ import torch
 from vitrina.errors import VitrinaError
 from vitrina.fields.grid import GridField, GridFieldConfig
 from vitrina.render import OccupancyGrid
+from vitrina.render.ndc import NDC
 
 CHECKPOINT_VERSION = 1
 
@@ -28,6 +29,7 @@ def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = N
         "density": field.density.detach().clone(),
         "colour": field.colour.detach().clone(),
         "index": None if field.index is None else field.index.clone(),
+        "ndc": None if field.ndc is None else field.ndc.state_dict(),
         "occupancy": None if occupancy is None else occupancy.occupied.clone(),
         "extra": extra or {},
     }
@@ -37,9 +39,11 @@ def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = N
     return path
 
 
-def load_field(path: Path, sparse: bool = False) -> tuple[GridField, OccupancyGrid | None, dict]:
+def load_field(path: Path, sparse: bool = False, world_space: str | None = None) -> tuple[GridField, OccupancyGrid | None, dict]:
     """A saved field (``path``: a ``.pt`` file, or a run folder whose ``checkpoints/field.pt`` it reads).
-    A sparse grid comes back dense (what baking, export and rendering read) unless ``sparse`` (a resume)."""
+    A sparse grid comes back dense (what baking, export and rendering read) unless ``sparse`` (a resume).
+    ``world_space``: what the caller does with the field's voxels (e.g. "bake"), refused for a field in
+    NDC (a forward-facing capture), whose voxels are not world-space boxes."""
     path = Path(path)
     if path.is_dir():
         path = path / "checkpoints" / "field.pt"
@@ -56,7 +60,10 @@ def load_field(path: Path, sparse: bool = False) -> tuple[GridField, OccupancyGr
     if (index is not None and index.shape != (r ** 3,)) or state["density"].shape[0] != rows:
         raise VitrinaError(f"{path} is damaged: its tensors do not fit a {r}^3 grid")
     field = GridField.from_tensors(GridFieldConfig(**state["config"]), state["box"], r, state["density"],
-                                   state["colour"], index)
+                                   state["colour"], index, NDC.from_state(state.get("ndc")))
+    if world_space and field.ndc is not None:
+        raise VitrinaError(f"{path} holds a forward-facing capture's field in normalised device coordinates, "
+                           f"which cannot {world_space}: its voxels are not boxes in the world (train with --no-ndc)")
     if not sparse:
         field = field.densified()
     occupancy = None

@@ -51,6 +51,7 @@ class DynamicTrainConfig(TrainConfig):
     # lr: deformation 26.70 / 0.946 vs 25.81 / 0.941, collision 26.34 / 0.959 vs 25.60 / 0.962
     density_lr: float | None = 1.0
     opacity_entropy: float = 0.0  # the static default (0.1) is not measured on dynamic scenes
+    ndc: bool = False  # the deformed kernel marches world space
     distortion: float = 0.0  # nor is the distortion (and the deformed kernel does not compute it)
     # nor are the static defaults' lighter TV and final anneal: the dynamic figures were measured with these
     tv_density: float = 6e-4
@@ -332,7 +333,7 @@ def save_dynamic_checkpoint(out: Path, trainer: DynamicTrainer) -> None:
     seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
     save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
                {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
-                "background_seen": seen, "step_ratio": trainer.config.step_ratio, "early_stop": trainer.config.early_stop,
+                "background_seen": seen, "step_ratio": trainer.step_ratio, "early_stop": trainer.config.early_stop,
                 "dynamic": trainer.dynamic_state()})
     tmp = out / "checkpoints" / ".trainer.pt.tmp"
     torch.save(trainer.state_dict(), tmp)

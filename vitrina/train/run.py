@@ -58,7 +58,7 @@ def config_from_dict(d: dict) -> TrainConfig:
         d["field"] = GridFieldConfig(**d["field"])
     if "prior" in d:
         d["prior"] = GeometryPriorConfig(**d["prior"])
-    for name in ("resolution_schedule", "phases"):  # JSON lists back to the tuples of the defaults
+    for name in ("resolution_schedule", "ndc_resolution_schedule", "phases"):  # JSON lists back to the tuples of the defaults
         if name in d:
             d[name] = tuple(tuple(x) for x in d[name])
     if d.get("semantic_weights") is not None:
@@ -154,7 +154,7 @@ def save_checkpoint(out: Path, trainer: Trainer) -> None:
     seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
     save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
                {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
-                "background_seen": seen, "step_ratio": trainer.config.step_ratio,
+                "background_seen": seen, "step_ratio": trainer.step_ratio,
                 "early_stop": trainer.config.early_stop})
     tmp = out / "checkpoints" / f".trainer.pt.tmp-{os.getpid()}"
     torch.save(trainer.state_dict(), tmp)

@@ -126,6 +126,16 @@ class TrainConfig:
     # background, 4000 steps) 26.22 without, 26.16 at 0.1, 25.72 at 1.0; fern (forward-facing, 3000
     # steps) 23.60 without, 22.70 at 0.1
     distortion: float | None = None
+    # a forward-facing capture's field in NDC (vitrina.render.ndc: the reference camera's frustum from
+    # its near plane to infinity as a cube, so a voxel covers about as many pixels at every depth), with
+    # box "scene", grown by ndc_resolution_schedule and marched at ndc_step_ratio instead. fern, 3000
+    # steps, one thread: 23.60 dB in world space (99 % of the box occupied, 151 samples a ray, training
+    # views 24.83, 1258 s) vs NDC up to 160^3 24.16 (41 %, 107, 25.14); up to 256^3 24.45 at step 0.5
+    # (162 samples, 1145 s), 24.61 at step 1.0 (91 samples, 755 s; training views 26.05): the grid's x
+    # and y are the image's, and 160 voxels across 504 pixels blur it
+    ndc: bool = True
+    ndc_resolution_schedule: tuple = ((0.0, 64), (0.15, 128), (0.35, 192), (0.55, 256))
+    ndc_step_ratio: float = 1.0
     step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
@@ -214,12 +224,21 @@ class Trainer:
         if self.forward_facing:
             self.notes.append(f"forward-facing capture (view axes within {spread:.0f} degrees of their mean)")
         points, colors = self._sparse_points()
-        self.box = self._field_box(points)
+        self.ndc = None
+        if self.forward_facing and config.ndc and config.box == "scene":
+            points, colors = self._setup_ndc(points, colors)
+            self.box = self._ndc_box()
+        else:
+            self.box = self._field_box(points)
         self.background = torch.as_tensor(scene.background, dtype=torch.float32)
         weights = dict(zip((BACKGROUND, STAND, PRODUCT), config.semantic_weights)) if config.semantic_weights else None
         self.rays = build_ray_bank(scene, self.train_frames, weights)
-        first_res = config.resolution_schedule[0][1]
+        # the growth and the marching step (NDC has its own: see TrainConfig.ndc)
+        self.schedule = config.ndc_resolution_schedule if self.ndc is not None else config.resolution_schedule
+        self.step_ratio = config.ndc_step_ratio if self.ndc is not None else config.step_ratio
+        first_res = self.schedule[0][1]
         self.field = GridField(config.field, self.box, resolution=first_res)
+        self.field.ndc = self.ndc
         self.occupancy = OccupancyGrid(self.box, config.occupancy_resolution)
         self.extent = float((self.box[1] - self.box[0]).max())  # scene units per unit of L_geo
         self.notes.append("semantic weights: " + ("per class from the label maps" if self.rays.weight is not None
@@ -248,14 +267,17 @@ class Trainer:
             self.notes.append(f"init from {'dense' if self.prior is not None else 'sparse'} points: "
                               f"{'on' if self.initialised_from_points else 'off (fewer than 50 inside the box)'}")
         if self.prior is not None and config.depth_prior:
-            self._add_depth_prior()
+            if self.ndc is not None:
+                self.notes.append("depth prior: off (the field is in NDC)")
+            else:
+                self._add_depth_prior()
         self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else self._auto_opacity_entropy()
         self.distortion = config.distortion if config.distortion is not None else self._auto_distortion()
         self.optimizer = self._make_optimizer()
         self.gradient_buffers = GradientBuffers()
         self.step = 0
         self.elapsed = 0.0  # training seconds so far (survives a resume)
-        self.stage = 1  # index of the next resolution_schedule entry
+        self.stage = 1  # index of the next self.schedule entry
         self.history: list[dict] = []
         self.initial_loss: float | None = None
         self.losses: list[float] = []  # total loss per step, for the convergence test
@@ -313,6 +335,47 @@ class Trainer:
         why = next((why for why, applies in reasons if applies), None)
         self.notes.append(f"{name}: on" if why is None else f"{name}: off ({why})")
         return value if why is None else 0.0
+
+    def _setup_ndc(self, points, colors):
+        """A forward-facing capture's field in NDC (vitrina.render.ndc): the near plane at 3/4 of the
+        nearest sparse points' distance (their 1st percentile; NeRF's LLFF loader puts it at 3/4 of the
+        nearest bound), or of the scene box's nearest corner in front without points. Returns the
+        points (and their colours) that lie beyond the near plane, the points in NDC."""
+        from vitrina.render.ndc import NDC
+
+        cams = self.scene.cameras[self.train_frames]
+        probe = NDC.for_cameras(cams, 1.0)
+        if points is not None and len(points):
+            depth = probe.depths(torch.as_tensor(np.asarray(points), dtype=torch.float32))
+            depth = depth[depth > 0]
+            nearest = float(torch.quantile(depth, 0.01)) if len(depth) else None
+        else:
+            corners = torch.as_tensor(np.array(np.meshgrid(*self.scene.scene_box.T)).reshape(3, -1).T, dtype=torch.float32)
+            depth = probe.depths(corners)
+            nearest = float(depth[depth > 0].min()) if (depth > 0).any() else None
+        if nearest is None:
+            raise VitrinaError("this forward-facing capture has no points (nor scene box) in front of its "
+                               "cameras to place the NDC near plane: train it with --no-ndc")
+        self.ndc = NDC.for_cameras(cams, 0.75 * nearest)
+        self.notes.append(f"field in NDC (forward-facing): near plane {self.ndc.near:.3g} in front of the mean camera")
+        if points is None:
+            return None, None
+        pts = torch.as_tensor(np.asarray(points), dtype=torch.float32)
+        beyond = self.ndc.depths(pts) > self.ndc.near
+        return self.ndc.points(pts[beyond]).numpy(), None if colors is None else np.asarray(colors)[beyond.numpy()]
+
+    def _ndc_box(self) -> torch.Tensor:
+        """x, y: what the training rays cross between the near plane and infinity (z from -1 to 1)."""
+        from vitrina.render.views import camera_rays
+
+        ends = []
+        for i in self.train_frames[:: max(1, len(self.train_frames) // 4)]:
+            origins, dirs, _ = camera_rays(self.scene.cameras, int(i))
+            on, dn = self.ndc.rays(origins[::97], dirs[::97])
+            ends += [on[:, :2], (on + ((1 - on[:, 2:]) / dn[:, 2:].clamp(min=1e-6)) * dn)[:, :2]]
+        xy = torch.cat(ends)
+        lo, hi = xy.min(0).values.clamp(min=-2), xy.max(0).values.clamp(max=2)
+        return torch.tensor([[lo[0], lo[1], -1.0], [hi[0], hi[1], 1.0]])
 
     def _field_box(self, points) -> torch.Tensor:
         """The field's ``(2, 3)`` box for ``config.box`` (see :class:`TrainConfig`)."""
@@ -449,7 +512,7 @@ class Trainer:
 
     @property
     def sample_step(self) -> float:
-        return self.field.voxel_size * self.config.step_ratio
+        return self.field.voxel_size * self.step_ratio
 
     @torch.no_grad()
     def update_occupancy(self) -> None:
@@ -480,8 +543,8 @@ class Trainer:
                     break
                 if self.tail_end is not None and self.step >= self.tail_end:
                     break
-                while self.stage < len(cfg.resolution_schedule) and progress >= cfg.resolution_schedule[self.stage][0]:
-                    self.grow(cfg.resolution_schedule[self.stage][1])
+                while self.stage < len(self.schedule) and progress >= self.schedule[self.stage][0]:
+                    self.grow(self.schedule[self.stage][1])
                     self.stage += 1
                 record = self._train_step(self.learning_rate(progress), progress)
                 self._check_convergence(record["loss"])
@@ -527,7 +590,7 @@ class Trainer:
     def _check_convergence(self, loss: float) -> None:
         """The paper's test: the mean loss over a window changed by < converge_tol (relative)."""
         cfg, w = self.config, self.config.converge_window
-        if self.stage < len(cfg.resolution_schedule):  # the grid will grow: its loss is not final
+        if self.stage < len(self.schedule):  # the grid will grow: its loss is not final
             self.losses.clear()
             return
         self.losses.append(loss)
