@@ -180,7 +180,8 @@ class GridField(torch.nn.Module):
         old, old_index = self.resolution, self.index
 
         def carry(values: torch.Tensor, empty: float = 0.0) -> torch.Tensor:
-            new = trilinear(values, old, points01, old_index)
+            # in chunks: trilinear's 8 corners of every vertex of a 256^3 grid at once are gigabytes
+            new = torch.cat([trilinear(values, old, p, old_index) for p in points01.split(1 << 20)])
             if vertices is not None:
                 new = torch.cat([torch.full_like(new[:1], empty), new])
             return new.contiguous()

@@ -19,9 +19,10 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
     On opaque products this removes most samples behind the first surface.
     """
     world = None
-    if field.ndc is not None:  # a forward-facing capture's field lives in NDC
+    ndc = getattr(field, "ndc", None)  # any field with query_density / query_rgb; a GridField may be in NDC
+    if ndc is not None:  # a forward-facing capture's field: rays are mapped into NDC
         world = origins, dirs
-        origins, dirs = field.ndc.rays(origins, dirs)
+        origins, dirs = ndc.rays(origins, dirs)
     samples = sample_rays(origins, dirs, field.box, step, occupancy, jitter=jitter)
     if early_stop > 0 and len(samples):
         with torch.no_grad():
@@ -34,6 +35,6 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
     if world is not None:
         from vitrina.render.fused import ndc_depth_to_world
 
-        out["depth"] = ndc_depth_to_world(field.ndc, *world, out["depth"], out["opacity"])
+        out["depth"] = ndc_depth_to_world(ndc, *world, out["depth"], out["opacity"])
     out["samples_per_ray"] = len(samples) / max(len(origins), 1)
     return out
