@@ -136,7 +136,10 @@ class TrainConfig:
     ndc: bool = True
     ndc_resolution_schedule: tuple = ((0.0, 64), (0.15, 128), (0.35, 192), (0.55, 256))
     ndc_step_ratio: float = 1.0
-    step_ratio: float = 0.5  # ray-marching step, in voxels of the current grid
+    # ray-marching step, in voxels of the current grid. 1.0 (NDC's) loses in world space at equal steps,
+    # one thread: lego-20, 4000 steps, 26.22 dB (358 s) vs 26.09 (279 s); DTU-20 sh 1, 3000 steps, 22.41
+    # (541 s) vs 21.90 (425 s): a fifth faster, not enough to buy the loss back
+    step_ratio: float = 0.5
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
     occupancy_warmup: int = 300  # first update: density needs time to grow where the images need it
