@@ -102,7 +102,10 @@ class TrainConfig:
     # 6e-5 / 6e-4, 26.12 at 2e-5 / 2e-4 (train views 28.4, 29.4, 29.7: less smoothing fits them better,
     # and below 6e-5 it stops helping the held-out ones); without the anneal, 6e-4 / 6e-3: 25.06
     tv_density: float = 6e-5
-    tv_colour: float = 6e-4
+    # None: 6e-4 for RGB colour, 6e-3 for view-dependent colour (sh_degree 1: four times the channels to
+    # fit the training views' highlights with). DTU-20 sh 1, 3000 steps, one thread: 22.41 dB at 6e-4,
+    # 22.74 at 2e-3, 22.91 at 6e-3 (training views 28.57, 28.58, 28.20)
+    tv_colour: float | None = None
     tv_voxels: int = 20_000
     # + opacity_entropy * the mean binary entropy of the rays' opacities: a ray should end on a surface
     # or pass through to the background, not in a fog. lego-20, 1500 steps, density lr 1.0: 0 -> 24.05 dB,
@@ -276,6 +279,9 @@ class Trainer:
                 self._add_depth_prior()
         self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else self._auto_opacity_entropy()
         self.distortion = config.distortion if config.distortion is not None else self._auto_distortion()
+        self.tv_colour = config.tv_colour if config.tv_colour is not None else (6e-3 if config.field.sh_degree > 0 else 6e-4)
+        self.notes.append(f"colour TV: {self.tv_colour:g}" + (" (view-dependent colour)" if config.tv_colour is None
+                                                              and config.field.sh_degree > 0 else ""))
         self.optimizer = self._make_optimizer()
         self.gradient_buffers = GradientBuffers()
         self.step = 0
@@ -649,7 +655,7 @@ class Trainer:
         f, r = self.field, self.field.resolution
         sparse = (f.index, f.vertices) if f.sparse else (None, None)
         tv = add_tv_grad(f.density, r, cfg.tv_voxels, gamma * cfg.tv_density, self.generator, *sparse)
-        tv += add_tv_grad(f.colour, r, cfg.tv_voxels, gamma * cfg.tv_colour, self.generator, *sparse)
+        tv += add_tv_grad(f.colour, r, cfg.tv_voxels, gamma * self.tv_colour, self.generator, *sparse)
         self.optimizer.step()
         self.step += 1
         if self.step >= cfg.occupancy_warmup and self.step % cfg.occupancy_every == 0:
