@@ -95,7 +95,7 @@ def save_run(trainer, name: str, train, out: Path) -> None:
 def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,
         save_dir: Path | None = None, max_steps: int = 100_000, sh_degree: int = 0,
         appearance_loss: str | None = None, alpha_weight: float | None = None,
-        distortion: float | None = None) -> dict:
+        distortion: float | None = None, ndc: bool = True) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
@@ -110,6 +110,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
         config.alpha_weight = alpha_weight
     if distortion is not None:
         config.distortion = distortion
+    config.ndc = ndc
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
     probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
@@ -128,7 +129,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
             "semantic": config.semantic_weights is not None, "sh_degree": sh_degree,
             "appearance_loss": config.appearance_loss, "alpha_weight": config.alpha_weight,
-            "distortion": trainer.distortion,
+            "distortion": trainer.distortion, "ndc": trainer.ndc is not None,
             "notes": trainer.notes, "psnr": final_psnr, "ssim": final_ssim, "train_s": round(fit["seconds"], 1),
             "steps": fit["steps"], "converged_at": fit["converged_at"], "load_s": round(load_s, 1),
             "loss_step0": trainer.initial_loss, "probes": probes,
@@ -159,21 +160,20 @@ def main() -> None:
                         help="weight of the opacity-vs-alpha term of L_app on RGBA data (default: the trainer's; 0: off)")
     parser.add_argument("--distortion", type=float, default=None,
                         help="weight of the distortion regulariser (default: the trainer's; 0: off)")
+    parser.add_argument("--no-ndc", action="store_true",
+                        help="train a forward-facing capture (fern) in world space, not in NDC (the baseline of TrainConfig.ndc)")
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
                         help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            new = [run(name, priors, args.budget_minutes, args.probe_seconds, save_dir=args.save_runs,
-                       max_steps=args.max_steps, sh_degree=args.sh_degree,
-                       appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
-                       distortion=args.distortion)]
+            options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=args.sh_degree,
+                           appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
+                           distortion=args.distortion, ndc=not args.no_ndc)
+            new = [run(name, priors, args.budget_minutes, args.probe_seconds, **options)]
             if priors and args.semantic_ablation:
-                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True,
-                                save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=args.sh_degree,
-                                appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
-                                distortion=args.distortion))
+                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True, **options))
             rows += new
             off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
             for r in new:
@@ -181,7 +181,7 @@ def main() -> None:
                 r["time_to_off_final_s"] = reach
                 print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3} semantic {r['semantic']!s:5} "
                       f"sh {r['sh_degree']} L_app {r['appearance_loss']} alpha {r['alpha_weight']:g} "
-                      f"dist {r['distortion']:g} "
+                      f"dist {r['distortion']:g} ndc {r['ndc']!s:5} "
                       f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
                       f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
                       f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
