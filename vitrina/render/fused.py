@@ -422,13 +422,6 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         background = torch.zeros(3)
     background = background.expand(len(origins), 3) if background.dim() == 1 else background
     out, counts = _FusedRender.apply(field.density, field.colour, background, args)
-    depth = out[:, 3] if world is None else ndc_depth_to_world(field.ndc, *world, out[:, 3], out[:, 4])
+    depth = out[:, 3] if world is None else field.ndc.world_depth(*world, (origins, dirs), out[:, 3], out[:, 4])
     return {"rgb": out[:, :3], "depth": depth, "opacity": out[:, 4], "distortion": out[:, 5],
             "samples_per_ray": float(counts.float().mean()) if len(counts) else 0.0}
-
-
-def ndc_depth_to_world(ndc, origins: torch.Tensor, dirs: torch.Tensor, depth: torch.Tensor,
-                       opacity: torch.Tensor) -> torch.Tensor:
-    """A composited ``depth`` (opacity x mean NDC distance, ``(N,)``) as opacity x world distance."""
-    mean = depth / opacity.clamp(min=1e-6)
-    return opacity * ndc.world_distance(origins, dirs, mean)

@@ -66,15 +66,23 @@ class NDC:
                              -2 * self.near / o[:, 2]], -1)
         return o_ndc, d_ndc / d_ndc.norm(dim=-1, keepdim=True)
 
-    def world_distance(self, origins: torch.Tensor, dirs: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+    def world_distance(self, origins: torch.Tensor, dirs: torch.Tensor, distance: torch.Tensor,
+                       ndc_rays: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """``distance (N,)`` along the NDC rays of world rays ``origins, dirs (N, 3)`` -> the distance
-        along the world rays to the same points (what a depth map reports)."""
-        o_ndc, d_ndc = self.rays(origins, dirs)
+        along the world rays to the same points (what a depth map reports). ``ndc_rays``: their
+        :meth:`rays`, when the caller has them already."""
+        o_ndc, d_ndc = ndc_rays if ndc_rays is not None else self.rays(origins, dirs)
         z_ndc = (o_ndc[:, 2] + distance * d_ndc[:, 2]).clamp(max=1 - 1e-6)
         z = 2 * self.near / (z_ndc - 1)  # the reference camera's z (negative in front of it)
         o = (origins - self.centre) @ self.rotation
         dz = (dirs @ self.rotation)[:, 2].clamp(max=-1e-6)
         return (z - o[:, 2]) / dz
+
+    def world_depth(self, origins: torch.Tensor, dirs: torch.Tensor, ndc_rays: tuple[torch.Tensor, torch.Tensor],
+                    depth: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
+        """A composited ``depth (N,)`` along the NDC rays (opacity x mean NDC distance) as opacity x
+        mean world distance, what every renderer returns."""
+        return opacity * self.world_distance(origins, dirs, depth / opacity.clamp(min=1e-6), ndc_rays)
 
     def state_dict(self) -> dict:
         return {"rotation": self.rotation.tolist(), "centre": self.centre.tolist(), "near": self.near,

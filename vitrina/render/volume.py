@@ -33,8 +33,6 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
     rgb = field.query_rgb(points, dirs[samples.ray_indices])
     out = composite(density, rgb, samples, len(origins), background)
     if world is not None:
-        from vitrina.render.fused import ndc_depth_to_world
-
-        out["depth"] = ndc_depth_to_world(ndc, *world, out["depth"], out["opacity"])
+        out["depth"] = ndc.world_depth(*world, (origins, dirs), out["depth"], out["opacity"])
     out["samples_per_ray"] = len(samples) / max(len(origins), 1)
     return out

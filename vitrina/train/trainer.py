@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from dataclasses import field as dataclass_field
 
 import numpy as np
@@ -365,7 +365,7 @@ class Trainer:
         if nearest is None:
             raise VitrinaError("this forward-facing capture has no points (nor scene box) in front of its "
                                "cameras to place the NDC near plane: train it with --no-ndc")
-        self.ndc = NDC.for_cameras(cams, 0.75 * nearest)
+        self.ndc = replace(probe, near=0.75 * nearest)
         self.notes.append(f"field in NDC (forward-facing): near plane {self.ndc.near:.3g} in front of the mean camera")
         if points is None:
             return None, None
