@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego,dtu,fern] [--priors both]
     .venv/bin/python bench/static.py --datasets dtu --priors on --semantic-ablation --max-steps 3000 --budget-minutes 600
-    .venv/bin/python bench/static.py --datasets dtu --priors on --sh-degree 1   # view-dependent colour
+    .venv/bin/python bench/static.py --datasets synth --priors on --sh-degree 1   # view-dependent colour
     .venv/bin/python bench/static.py --datasets lego,dtu --priors on --appearance-loss mse   # L_app ablation
 
 Protocols (shared/data/README.md):
@@ -11,6 +11,8 @@ Protocols (shared/data/README.md):
 - fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test);
 - synth: the built-in watch scene, 20 views at 400x300, 6 held-out views, scored inside the product
   and stand masks (``--semantic-ablation`` adds a run with the paper's semantic L_app weights).
+Colour: view-dependent (``--sh-degree 1``) for the glossy lego and DTU, where it wins at the budget, RGB
+for fern and synth (``PROTOCOL_SH_DEGREE``; ``--sh-degree`` sets one for all).
 Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
 poses fixed, outlier filter + Poisson surface -> dense initialisation, uniform L_app (the semantic
 weights lost on DTU, issue 5); the depth prior L_geo is off by default (see README). "off" = an empty,
@@ -63,6 +65,9 @@ def synth():
 
 
 PROTOCOLS = {"lego": lego, "dtu": dtu, "fern": fern, "synth": synth}
+# the colour each protocol is measured with (README, "view-dependent colour"): degree-1 SH wins on the
+# glossy lego and DTU at 10 minutes and loses on the diffuse synth product; fern's in NDC is not measured
+PROTOCOL_SH_DEGREE = {"lego": 1, "dtu": 1, "fern": 0, "synth": 0}
 
 
 def score(trainer, scene, frames, in_mask: bool) -> tuple[float, float]:
@@ -152,8 +157,9 @@ def main() -> None:
     parser.add_argument("--probe-seconds", type=float, default=30.0)
     parser.add_argument("--semantic-ablation", action="store_true",
                         help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (issue 5's comparison)")
-    parser.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
-                        help="1: view-dependent colour (degree-1 spherical harmonics, see README)")
+    parser.add_argument("--sh-degree", type=int, choices=[0, 1], default=None,
+                        help="0: RGB, 1: view-dependent colour (degree-1 spherical harmonics, see README); "
+                             "default: each protocol's (lego, dtu 1; fern, synth 0)")
     parser.add_argument("--appearance-loss", choices=["mse", "l1"], default=None,
                         help="L_app (default: the trainer's, MSE; see TrainConfig.appearance_loss)")
     parser.add_argument("--alpha-weight", type=float, default=None,
@@ -165,10 +171,13 @@ def main() -> None:
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
                         help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
+    unknown = set(args.datasets.split(",")) - set(PROTOCOLS)
+    if unknown:
+        parser.error(f"unknown dataset(s) {', '.join(sorted(unknown))}; choose from {', '.join(PROTOCOLS)}")
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=args.sh_degree,
+            options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=PROTOCOL_SH_DEGREE[name] if args.sh_degree is None else args.sh_degree,
                            appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
                            distortion=args.distortion, ndc=not args.no_ndc)
             new = [run(name, priors, args.budget_minutes, args.probe_seconds, **options)]

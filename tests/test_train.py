@@ -201,13 +201,13 @@ def test_forward_facing_capture_keeps_the_box_off_the_cameras_and_the_entropy_of
     assert cameras_inside(_trainer(fern, init_from_points=False, ndc=False, box_scale=1.5,
                                    resolution_schedule=((0.0, 16),))) > 0
     around = _trainer(small_scene)  # cameras around the product: the entropy stays on
-    assert not around.forward_facing and around.opacity_entropy == 0.1
+    assert not around.forward_facing and around.opacity_entropy == 0.05
     assert around.envmap is not None and around.distortion == 0.1  # and the distortion: on
     room = _trainer(small_scene, box="points")
     assert room.opacity_entropy == 0.0 and room.distortion == 0.0  # the room: the field holds everything
     # from an empty grid every ray starts near opacity 0, where the entropy would hold it
     assert _trainer(small_scene, init_from_points=False).opacity_entropy == 0.0
-    assert _trainer(small_scene, opacity_entropy=0.05).opacity_entropy == 0.05  # set by hand: kept
+    assert _trainer(small_scene, opacity_entropy=0.2).opacity_entropy == 0.2  # set by hand: kept
 
 
 def test_view_dependent_colour_fits_the_glossy_dtu_skull(data_dir):

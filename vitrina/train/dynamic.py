@@ -50,7 +50,7 @@ class DynamicTrainConfig(TrainConfig):
     # the static loop's separate density lr pays here too: 1200 steps, held-out PSNR / SSIM with 1.0 vs
     # lr: deformation 26.70 / 0.946 vs 25.81 / 0.941, collision 26.34 / 0.959 vs 25.60 / 0.962
     density_lr: float | None = 1.0
-    opacity_entropy: float = 0.0  # the static default (0.1) is not measured on dynamic scenes
+    opacity_entropy: float = 0.0  # the static default (0.05) is not measured on dynamic scenes
     ndc: bool = False  # the deformed kernel marches world space
     distortion: float = 0.0  # nor is the distortion (and the deformed kernel does not compute it)
     # nor are the static defaults' lighter TV and final anneal: the dynamic figures were measured with these

@@ -110,7 +110,9 @@ class TrainConfig:
     # + opacity_entropy * the mean binary entropy of the rays' opacities: a ray should end on a surface
     # or pass through to the background, not in a fog. lego-20, 1500 steps, density lr 1.0: 0 -> 24.05 dB,
     # 39.7 samples a ray, 162 CPU s; 0.1 -> 24.08, 26.5, 120 s; 0.3 -> 22.61, 23.1, 103 s.
-    # None: 0.1 for an object whose surroundings are left to the background, 0 when the field's box holds
+    # None: 0.05 for an object whose surroundings are left to the background (10 minutes each, one thread,
+    # side by side, against 0.1: DTU-20 sh 1 24.74 -> 25.06 dB, both 5007 steps; 0.2: 24.04; lego-20 RGB
+    # 26.68 -> 26.76, sh 1 27.11 -> 27.28), 0 when the field's box holds
     # everything the cameras see (box="points", or a forward-facing capture): there nearly every ray ends
     # on a surface, and the entropy's barrier at opacity 0.5 keeps empty what the init left empty. By
     # measurement (one thread each): DTU-20, 3 minutes, 21.38 dB with 0.1 vs 19.67 without; fern, 3
@@ -327,8 +329,8 @@ class Trainer:
         return True
 
     def _auto_opacity_entropy(self) -> float:
-        """``opacity_entropy=None``: 0.1, or 0 where it is off by measurement (see :class:`TrainConfig`)."""
-        return self._on_unless("opacity entropy", 0.1, [("forward-facing capture", self.forward_facing),
+        """``opacity_entropy=None``: 0.05, or 0 where it is off by measurement (see :class:`TrainConfig`)."""
+        return self._on_unless("opacity entropy", 0.05, [("forward-facing capture", self.forward_facing),
                                                          ("the box holds the whole scene", self.config.box == "points"),
                                                          ("no initial surface", not self.initialised_from_points)])
 
