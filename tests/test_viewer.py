@@ -451,8 +451,11 @@ def test_server_binds_loopback_unless_told(lego_asset):
 
 
 def test_view_verb_prints_the_url_and_stops_on_ctrl_c(lego_asset, tmp_path, capsys):
+    # Ctrl-C as a terminal delivers it: a runner started in the background (`cmd &` in a script) passes
+    # SIGINT ignored to its children, and Python then keeps ignoring it, so the child gets the default back
     proc = subprocess.Popen([sys.executable, "-m", "vitrina", "view", str(lego_asset), "--port", "0", "--no-open"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         url = line.split(" at ")[1].split()[0]
