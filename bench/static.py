@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego,dtu,fern] [--priors both]
     .venv/bin/python bench/static.py --datasets dtu --priors on --semantic-ablation --max-steps 3000 --budget-minutes 600
-    .venv/bin/python bench/static.py --datasets synth --priors on --sh-degree 1   # view-dependent colour
+    .venv/bin/python bench/static.py --datasets lego,dtu --priors on --sh-degree 0   # RGB colour (default: per protocol)
     .venv/bin/python bench/static.py --datasets lego,dtu --priors on --appearance-loss mse   # L_app ablation
 
 Protocols (shared/data/README.md):
@@ -177,7 +177,8 @@ def main() -> None:
     rows = []
     for name in args.datasets.split(","):
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=PROTOCOL_SH_DEGREE[name] if args.sh_degree is None else args.sh_degree,
+            sh_degree = PROTOCOL_SH_DEGREE[name] if args.sh_degree is None else args.sh_degree
+            options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=sh_degree,
                            appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
                            distortion=args.distortion, ndc=not args.no_ndc)
             new = [run(name, priors, args.budget_minutes, args.probe_seconds, **options)]
