@@ -73,6 +73,12 @@ class TrainConfig:
     anneal: float = 0.2
     anneal_to: float = 0.1
     density_lr: float | None = 1.0  # None: lr
+    # the colour grid's own rate (the environment map keeps lr). None: lr for RGB colour, lr / 4 for
+    # view-dependent colour, whose four coefficients a channel otherwise chase each view's highlights.
+    # 10 minutes each, one thread, two side by side: lego-20 sh 1 at 0.1: 27.47 / 0.920 and 27.42 / 0.920
+    # (two pairs), 0.05: 27.66 / 0.924, 0.025: 27.69 / 0.925 (training views 32.6, 32.7, 32.7); DTU-20
+    # sh 1, 0.1: 25.22 / 0.950, 0.025: 25.25 / 0.952. RGB lego at 1500 steps: 0.1 24.52, 0.05 24.46
+    colour_lr: float | None = None
     # (start as a fraction of the budget, alpha, beta, gamma): geometry first, then appearance
     phases: tuple = ((0.0, 0.5, 0.4, 0.1), (0.4, 0.3, 0.6, 0.1))
     # "mse" or "l1". Measured (held-out PSNR, MSE vs L1): at equal steps, one thread, L1 wins around an
@@ -284,6 +290,10 @@ class Trainer:
         self.tv_colour = config.tv_colour if config.tv_colour is not None else (6e-3 if config.field.sh_degree > 0 else 6e-4)
         self.notes.append(f"colour TV: {self.tv_colour:g}" + (" (view-dependent colour)" if config.tv_colour is None
                                                               and config.field.sh_degree > 0 else ""))
+        self.colour_lr = config.colour_lr if config.colour_lr is not None else \
+            (0.25 * config.lr if config.field.sh_degree > 0 else config.lr)
+        if config.colour_lr is None and config.field.sh_degree > 0:
+            self.notes.append(f"colour learning rate: {self.colour_lr:g} (view-dependent colour)")
         self.optimizer = self._make_optimizer()
         self.gradient_buffers = GradientBuffers()
         self.step = 0
@@ -512,9 +522,11 @@ class Trainer:
 
     def _make_optimizer(self):
         cfg = self.config
-        rest = [self.field.colour] + (list(self.envmap.parameters()) if self.envmap else [])
         density_scale = 1.0 if cfg.density_lr is None else cfg.density_lr / cfg.lr
-        groups = [{"params": [self.field.density], "lr_scale": density_scale}, {"params": rest, "lr_scale": 1.0}]
+        groups = [{"params": [self.field.density], "lr_scale": density_scale},
+                  {"params": [self.field.colour], "lr_scale": self.colour_lr / cfg.lr}]
+        if self.envmap:
+            groups.append({"params": list(self.envmap.parameters()), "lr_scale": 1.0})
         return torch.optim.Adam(groups, lr=cfg.lr, betas=(0.9, 0.99), fused=True)
 
     def background_for(self, dirs: torch.Tensor) -> torch.Tensor:
@@ -668,7 +680,7 @@ class Trainer:
                 "allocated": (len(f.density) - 1) / r ** 3 if f.sparse else 1.0}
 
     def _set_learning_rate(self, lr: float) -> None:
-        """``lr`` on colour (and the environment map), scaled per param group (density: ``density_lr``)."""
+        """``lr`` on the environment map, scaled per param group (density: ``density_lr``, colour: ``colour_lr``)."""
         for group in self.optimizer.param_groups:
             group["lr"] = lr * group["lr_scale"]
 
@@ -692,6 +704,9 @@ class Trainer:
         if self.envmap is not None and state.get("envmap") is not None:
             self.envmap.load_state_dict(state["envmap"])
         self.optimizer = self._make_optimizer()
+        if len(state["optimizer"]["param_groups"]) != len(self.optimizer.param_groups):
+            raise VitrinaError("this checkpoint's optimiser state is from an older vitrina (its parameter groups "
+                               "differ): resume it with the version that wrote it, or train afresh")
         self.optimizer.load_state_dict(state["optimizer"])
         self.step, self.elapsed, self.stage = state["step"], state["elapsed"], state["stage"]
         self.tail_end = state.get("tail_end")
