@@ -176,8 +176,8 @@ def main() -> None:
         parser.error(f"unknown dataset(s) {', '.join(sorted(unknown))}; choose from {', '.join(PROTOCOLS)}")
     rows = []
     for name in args.datasets.split(","):
+        sh_degree = PROTOCOL_SH_DEGREE[name] if args.sh_degree is None else args.sh_degree
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            sh_degree = PROTOCOL_SH_DEGREE[name] if args.sh_degree is None else args.sh_degree
             options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=sh_degree,
                            appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
                            distortion=args.distortion, ndc=not args.no_ndc)

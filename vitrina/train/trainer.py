@@ -287,13 +287,8 @@ class Trainer:
                 self._add_depth_prior()
         self.opacity_entropy = config.opacity_entropy if config.opacity_entropy is not None else self._auto_opacity_entropy()
         self.distortion = config.distortion if config.distortion is not None else self._auto_distortion()
-        self.tv_colour = config.tv_colour if config.tv_colour is not None else (6e-3 if config.field.sh_degree > 0 else 6e-4)
-        self.notes.append(f"colour TV: {self.tv_colour:g}" + (" (view-dependent colour)" if config.tv_colour is None
-                                                              and config.field.sh_degree > 0 else ""))
-        self.colour_lr = config.colour_lr if config.colour_lr is not None else \
-            (0.25 * config.lr if config.field.sh_degree > 0 else config.lr)
-        if config.colour_lr is None and config.field.sh_degree > 0:
-            self.notes.append(f"colour learning rate: {self.colour_lr:g} (view-dependent colour)")
+        self.tv_colour = self._colour_setting("colour TV", config.tv_colour, 6e-4, 6e-3)
+        self.colour_lr = self._colour_setting("colour learning rate", config.colour_lr, config.lr, 0.25 * config.lr)
         self.optimizer = self._make_optimizer()
         self.gradient_buffers = GradientBuffers()
         self.step = 0
@@ -337,6 +332,18 @@ class Trainer:
                 column = self.field.colour[:, c * dc]
                 column[known.reshape(-1)] = logit[0, c].reshape(-1)[known.reshape(-1)]
         return True
+
+    def _colour_setting(self, name: str, configured: float | None, rgb: float, view_dependent: float) -> float:
+        """``configured``, or when None the default for the field's colour (see :class:`TrainConfig`);
+        the log says which."""
+        if configured is not None:
+            value, why = configured, ""
+        elif self.config.field.sh_degree > 0:
+            value, why = view_dependent, " (view-dependent colour)"
+        else:
+            value, why = rgb, ""
+        self.notes.append(f"{name}: {value:g}{why}")
+        return value
 
     def _auto_opacity_entropy(self) -> float:
         """``opacity_entropy=None``: 0.05, or 0 where it is off by measurement (see :class:`TrainConfig`)."""
