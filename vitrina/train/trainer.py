@@ -52,8 +52,14 @@ class TrainConfig:
     budget_minutes: float = 10.0  # wall-clock training time (data loading, logging and checkpoints not included)
     max_steps: int = 100_000  # the other budget; schedules run on whichever is used up first
     rays_per_step: int = 4096
-    # (fraction of the budget, grid resolution): coarse-to-fine growth
-    resolution_schedule: tuple = ((0.0, 64), (0.15, 96), (0.35, 128), (0.55, 160))
+    # (fraction of the budget, grid resolution): coarse-to-fine growth. A voxel is the box's longest side
+    # / (R - 1): lego-20's box is 1.45 x 2.54 x 1.69 units, so at 160^3 a voxel spans 2.2 pixels of a test
+    # view along its long axis and its renders match the truth blurred by a 0.6-pixel Gaussian (image
+    # gradient energy 0.0050 vs 0.0097 unblurred). With the march step held at ~0.008 units (step_ratio
+    # 0.6 below), 10 minutes each, one thread, two side by side, sh 1: lego-20 160^3 27.69 / 0.925 (9.4 k
+    # steps), 192^3 27.79 / 0.927 twice (8.8 k, 9.1 k), 224^3 at step 0.7 27.74 / 0.926, 192^3 from 45 %
+    # of the budget 27.76; DTU-20 25.25 / 0.952 -> 25.33 / 0.953 at 192^3
+    resolution_schedule: tuple = ((0.0, 64), (0.15, 96), (0.35, 144), (0.55, 192))
     field: GridFieldConfig = field(default_factory=GridFieldConfig)
     # Adam on raw colour logits (lr) and raw density (density_lr). By measurement on lego-20, 1500 steps,
     # 4 test views, one thread: one lr for both, 0.1 with 22 decays (ending at 0.1 x lr): 21.16 dB;
@@ -149,8 +155,9 @@ class TrainConfig:
     ndc_step_ratio: float = 1.0
     # ray-marching step, in voxels of the current grid. 1.0 (NDC's) loses in world space at equal steps,
     # one thread: lego-20, 4000 steps, 26.22 dB (358 s) vs 26.09 (279 s); DTU-20 sh 1, 3000 steps, 22.41
-    # (541 s) vs 21.90 (425 s): a fifth faster, not enough to buy the loss back
-    step_ratio: float = 0.5
+    # (541 s) vs 21.90 (425 s): a fifth faster, not enough to buy the loss back. 0.6 with the 192^3 end
+    # above: the world step of 0.5 x a 160^3 voxel (more samples a ray cost steps: 0.35 loses 0.1 dB)
+    step_ratio: float = 0.6
     occupancy_resolution: int = 64
     occupancy_every: int = 100  # steps between occupancy updates
     occupancy_warmup: int = 300  # first update: density needs time to grow where the images need it
