@@ -92,14 +92,14 @@ def test_loss_phases_and_learning_rate_schedule(small_scene):
     assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 2 * 0.1 ** 0.995)
     trainer._train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
-    assert lrs[id(trainer.field.density)] == pytest.approx(1.0 * 0.9)  # density moves 10x faster
+    assert lrs[id(trainer.field.density)] == pytest.approx(1.5 * 0.9)  # density moves 15x faster
     assert lrs[id(trainer.field.colour)] == pytest.approx(0.1 * 0.9)
     # view-dependent colour moves at a quarter of the rate; an environment map keeps lr
     trainer = _trainer(small_scene, init_from_points=False, background="envmap", field=GridFieldConfig(sh_degree=1))
     trainer._train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
     assert lrs[id(trainer.field.colour)] == pytest.approx(0.025 * 0.9)
-    assert lrs[id(trainer.field.density)] == pytest.approx(1.0 * 0.9)
+    assert lrs[id(trainer.field.density)] == pytest.approx(1.5 * 0.9)
     assert all(lrs[id(p)] == pytest.approx(0.1 * 0.9) for p in trainer.envmap.parameters())
 
 

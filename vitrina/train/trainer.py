@@ -67,6 +67,9 @@ class TrainConfig:
     # sharp surface is ~100 raw units deep at 160^3, colour logits a few. Density 1.0 with colour 0.3:
     # 24.05; colour 0.1: 24.52 (with the entropy below); 0.05: 24.46. Density 2.0+ fills the box with
     # faint fog at each growth stage (occupancy 0.9, 140+ samples a ray); 1.5: 24.64 but 18 % slower.
+    # Later (entropy, sparse 192^3 grid), 10 minutes each, one thread, two side by side, density 1.0 vs
+    # 1.5: lego-20 sh 1 27.79 / 0.927 (twice) vs 27.90 / 0.928 and 27.88 / 0.928 (8.2 k steps against
+    # 8.8-9.1 k, occupancy 0.29 both); DTU-20 sh 1 25.33 vs 25.34; fern (NDC, RGB) 24.61 vs 24.76
     lr: float = 0.1
     # the paper's "x0.9 every 1000 steps", scaled to the budget: lr drops x lr_decay at lr_decays
     # evenly spaced points of it. 3 by measurement: at 5000 steps 25.06 dB with 3, 24.91 with 22
@@ -78,7 +81,7 @@ class TrainConfig:
     # 0.2: 26.12, 0.3: 26.09
     anneal: float = 0.2
     anneal_to: float = 0.1
-    density_lr: float | None = 1.0  # None: lr
+    density_lr: float | None = 1.5  # None: lr
     # the colour grid's own rate (the environment map keeps lr). None: lr for RGB colour, lr / 4 for
     # view-dependent colour, whose four coefficients a channel otherwise chase each view's highlights.
     # 10 minutes each, one thread, two side by side: lego-20 sh 1 at 0.1: 27.47 / 0.920 and 27.42 / 0.920
