@@ -87,14 +87,15 @@ def save_run(trainer, name: str, train, out: Path) -> None:
     """The trained field as a run folder (what `vitrina bake` and bench/bake.py read)."""
     from dataclasses import asdict
 
-    from vitrina.train.run import _write_json, save_checkpoint
+    from vitrina.outputs import atomic_text, make_folder
+    from vitrina.train.run import save_run_checkpoint
 
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    _write_json(out / "config.json", {"data": str((DATA / DATASET_DIRS[name]).resolve()), "format": name,
-                                      "train_views_spec": None, "holdout_views_spec": None,
-                                      "train_frames": [int(i) for i in train], "holdout_frames": [],
-                                      "train": asdict(trainer.config)})
-    save_checkpoint(out, trainer)
+    make_folder(out, "run")
+    atomic_text(out / "config.json", json.dumps({
+        "data": str((DATA / DATASET_DIRS[name]).resolve()), "format": name, "train_views_spec": None,
+        "holdout_views_spec": None, "train_frames": [int(i) for i in train], "holdout_frames": [],
+        "train": asdict(trainer.config)}, indent=2))
+    save_run_checkpoint(out, trainer)
 
 
 def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,

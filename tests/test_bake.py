@@ -242,7 +242,7 @@ def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp
     from vitrina.fields.background import EnvironmentMap
     from vitrina.train import TrainConfig, Trainer
     from vitrina.train.checkpoint import load_field
-    from vitrina.train.run import save_checkpoint
+    from vitrina.train.run import save_run_checkpoint
 
     env = EnvironmentMap(8)
     with torch.no_grad():
@@ -255,7 +255,7 @@ def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp
                                                                      envmap_height=8, init_from_points=False), log=lambda *_: None)
     with torch.no_grad():
         trainer.envmap.logits.copy_(env.logits)
-    save_checkpoint(tmp_path, trainer)
+    save_run_checkpoint(tmp_path, trainer)
     _, _, extra = load_field(tmp_path)
     expected = env.mean_seen(trainer.rays.dirs)
     torch.testing.assert_close(extra["background_seen"], expected)

@@ -133,7 +133,8 @@ def test_bake_and_render_verbs(field, tmp_path, capsys):
     assert report["bytes"] == asset.stat().st_size and report["config"]["rgb_bits"] == [4, 5, 4]
     frames = tmp_path / "frames"
     assert main(["render", str(asset), "--orbit", "2", "--size", "32x24", "-o", str(frames)]) == 0
-    assert sorted(p.name for p in frames.iterdir()) == ["orbit_000.png", "orbit_001.png", "render.json"]
+    assert sorted(p.name for p in frames.iterdir()) == [".vitrina-output.json", "orbit_000.png", "orbit_001.png",
+                                                         "render.json"]
     image = np.asarray(Image.open(frames / "orbit_000.png"))
     assert image.shape == (24, 32, 3) and image.min() < 200  # something was drawn on the white background
     camera = {"transform_matrix": look_at(np.array([0, -3.0, 0.5]), np.zeros(3)).tolist(), "w": 16, "h": 16,

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vitrina import datasets
+from vitrina.errors import VitrinaError
 from vitrina.datasets import DatasetError
 
 
@@ -88,11 +89,15 @@ def test_write_refuses_existing_output_unless_overwrite(data_dir, tmp_path):
     out = tmp_path / "scene"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    with pytest.raises(DatasetError, match="--overwrite"):
+    with pytest.raises(VitrinaError, match="--overwrite"):
         datasets.write_scene(scene, out)
+    with pytest.raises(VitrinaError, match="not a folder vitrina wrote"):  # a user's folder, --overwrite or not
+        datasets.write_scene(scene, out, overwrite=True)
     assert (out / "keep.txt").read_text() == "mine"
-    datasets.write_scene(scene, out, overwrite=True)
-    assert not (out / "keep.txt").exists() and len(datasets.load(out)) == 2
+    (out / "keep.txt").unlink()
+    datasets.write_scene(scene, out)  # empty: written
+    datasets.write_scene(scene.subset([0]), out, overwrite=True)  # vitrina's own scene: replaced
+    assert len(datasets.load(out)) == 1
     assert [p.name for p in tmp_path.iterdir()] == ["scene"]  # no temporary folders left behind
 
 

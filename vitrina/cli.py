@@ -113,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--split", default="test", help="split to render (default: test)")
     ev.add_argument("--every", type=int, default=1, help="render every N-th frame of the split (default 1)")
     ev.add_argument("-o", "--out", type=Path, required=True, help="folder for <frame stem>.png and metrics.json")
+    ev.add_argument("--overwrite", action="store_true", help="replace a frames folder vitrina wrote")
     _bake_render_parsers(verbs)
     _segment_parser(verbs)
     _compose_parser(verbs)
@@ -199,6 +200,7 @@ def cmd_eval(args) -> int:
     from vitrina.train.dynamic import eval_dynamic_run, is_dynamic_run
     from vitrina.train.run import eval_run
 
+    _check_output(args.out, args.overwrite, (), [args.run, args.data])
     evaluate = eval_composition if is_composition(args.run) else eval_dynamic_run if is_dynamic_run(args.run) else eval_run
     result = evaluate(args.run, args.data, args.split, args.every, args.out)
     print(json.dumps(result))
@@ -261,6 +263,8 @@ def _bake_render_parsers(verbs) -> None:
     bake.add_argument("--diffuse-only", action="store_true",
                       help="bake one colour per voxel even from a view-dependent field (--sh-degree 1): an asset "
                            "about a quarter the size, without highlights")
+    bake.add_argument("--overwrite", action="store_true", help="replace an asset vitrina wrote")
+    bake.add_argument("--max-memory", metavar="SIZE", help="refuse a bake needing more (default: half the RAM)")
     bake.add_argument("--json", action="store_true", help="print the bake report as JSON")
 
     render = verbs.choices["render"]
@@ -282,6 +286,8 @@ def _bake_render_parsers(verbs) -> None:
     render.add_argument("--no-skip", action="store_true", help="no empty-space skipping (same image, slower)")
     render.add_argument("--no-early-stop", action="store_true", help="march rays to the end (no T < 0.05 stop)")
     render.add_argument("--no-lod", action="store_true", help="level 0 at every distance")
+    render.add_argument("--overwrite", action="store_true", help="replace a video or frames folder vitrina wrote")
+    render.add_argument("--max-memory", metavar="SIZE", help="refuse a render needing more (default: half the RAM)")
     render.add_argument("--json", action="store_true", help="print the render summary as JSON")
 
 
@@ -359,11 +365,15 @@ def cmd_segment(args) -> int:
 
 def cmd_bake(args) -> int:
     from vitrina.bake import LodConfig, bake_run, preset
+    from vitrina.memory import parse_size
+    from vitrina.outputs import check_file
 
+    check_file(args.out, (".vitrina",), args.overwrite, inputs=[args.run])
     lod = LodConfig(distances=tuple(args.lod_distances)) if args.lod_distances else None
     config = preset(args.preset, resolution=args.resolution, samples=args.samples, levels=args.levels,
                     prune_k=args.prune_k, prune_sigma=args.prune_sigma, lod=lod,
-                    prune_psnr=None if args.prune_psnr == 0 else args.prune_psnr)
+                    prune_psnr=None if args.prune_psnr == 0 else args.prune_psnr,
+                    max_memory=parse_size(args.max_memory))
     if args.no_prune:
         config.prune_k = None
     config.view_dependent = not args.diffuse_only
@@ -388,16 +398,16 @@ def cmd_bake(args) -> int:
 
 def cmd_render(args) -> int:
     from vitrina.asset import read_asset
+    from vitrina.memory import parse_size as parse_memory
     from vitrina.player import RenderConfig
-    from vitrina.player.output import data_times, render_asset, select_cameras
+    from vitrina.player.output import check_render_options, data_times, parse_size, render_asset, select_cameras
 
     if args.asset.is_dir():
         return _render_fields(args)
-    try:
-        size = tuple(int(v) for v in args.size.lower().split("x"))
-        assert len(size) == 2 and min(size) > 0
-    except (ValueError, AssertionError):
-        raise VitrinaError(f"--size {args.size}: expected WxH, e.g. 720x860") from None
+    size = parse_size(args.size)
+    check_render_options(args.step_ratio, args.fps)
+    max_memory = parse_memory(args.max_memory)
+    _check_output(args.out, args.overwrite, (".mp4",), [args.asset, args.data])
     box = read_asset(args.asset).box if args.orbit is not None else None
     cameras, stems, truth, background = select_cameras(args.camera, args.orbit, args.data, args.split,
                                                        args.every, size, box)
@@ -405,7 +415,7 @@ def cmd_render(args) -> int:
                           skip=not args.no_skip, lod=not args.no_lod)
     summary = render_asset(args.asset, args.out, cameras, stems, truth, background, config, args.fps,
                            log=lambda msg: print(msg, file=sys.stderr, flush=True),
-                           times=data_times(args.data, args.split, args.every))
+                           times=data_times(args.data, args.split, args.every), max_memory=max_memory)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -413,6 +423,16 @@ def cmd_render(args) -> int:
     print(f"{args.out}: {summary['frames']} frames, {summary['ms_mean']:.0f} ms/frame, "
           f"{summary['samples_per_ray_mean']:.1f} samples/ray{psnr}")
     return 0
+
+
+def _check_output(out: Path, overwrite: bool, file_suffixes: tuple[str, ...], inputs) -> None:
+    """``-o`` of eval and render: a file with one of ``file_suffixes``, else a folder of frames."""
+    from vitrina.outputs import check_file, check_folder
+
+    if out.suffix.lower() in file_suffixes:
+        check_file(out, file_suffixes, overwrite, inputs)
+    else:
+        check_folder(out, "frames", overwrite, inputs)
 
 
 def _render_fields(args) -> int:
@@ -423,6 +443,7 @@ def _render_fields(args) -> int:
     if args.data is None or not (is_composition(args.asset) or is_dynamic_run(args.asset)):
         raise VitrinaError(f"{args.asset}: a folder renders only as a dynamic run or a composition, with --data; "
                            "for an asset give the .vitrina file")
+    _check_output(args.out, args.overwrite, (), [args.asset, args.data])
     render = eval_composition if is_composition(args.asset) else eval_dynamic_run
     result = render(args.asset, args.data, args.split, args.every, args.out)
     print(json.dumps(result) if args.json else f"{args.out}: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f}")
@@ -509,7 +530,8 @@ def _chain_export_parsers(verbs) -> None:
                         help="iso-level as a share of solid matter's density (default 0.5: half-maximum)")
     export.add_argument("--iso", type=float, help="an explicit iso density per scene unit (overrides --surface)")
     export.add_argument("--level", type=int, default=0, help="asset LOD level to export (default 0, the finest)")
-    export.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    export.add_argument("--overwrite", action="store_true", help="replace a file vitrina wrote")
+    export.add_argument("--max-memory", metavar="SIZE", help="refuse an export needing more (default: half the RAM)")
     export.add_argument("--json", action="store_true", help="print the export summary as JSON")
 
 
@@ -553,9 +575,11 @@ def cmd_demo(args) -> int:
 
 def cmd_export(args) -> int:
     from vitrina.export import ExportConfig, export
+    from vitrina.memory import parse_size
 
     fmt = args.format or args.out.suffix.lower().lstrip(".")
-    config = ExportConfig(format=fmt, faces=args.faces, surface=args.surface, iso=args.iso, level=args.level)
+    config = ExportConfig(format=fmt, faces=args.faces, surface=args.surface, iso=args.iso, level=args.level,
+                          max_memory=parse_size(args.max_memory))
     summary = export(args.source, args.out, config, args.overwrite,
                      log=lambda msg: print(msg, file=sys.stderr, flush=True))
     if args.json:
@@ -574,6 +598,9 @@ assert set(COMMANDS) == set(VERBS)
 
 
 def main(argv: list[str] | None = None) -> int:
+    from vitrina.interrupts import terminate_as_interrupt
+
+    terminate_as_interrupt()  # `kill` ends a verb as Ctrl-C does: its checkpoint, one line
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.verb is None:

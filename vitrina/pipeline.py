@@ -34,6 +34,7 @@ from vitrina.bake import PRESETS, bake_run, preset
 from vitrina.capture import CaptureConfig, process
 from vitrina.errors import VitrinaError
 from vitrina.evaluate.report import ReportConfig, build_report
+from vitrina.outputs import atomic_text, check_writable, folder_kind, make_folder
 from vitrina.synth import SynthConfig
 from vitrina.train import TrainConfig
 
@@ -107,17 +108,14 @@ class Chain:
         self.results: dict[str, dict] = {name: s.get("result", {}) for name, s in self.state["stages"].items()}
 
     def _save_state(self) -> None:
-        path = self.out / STATE
-        tmp = path.with_name(f".{STATE}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self.state | {"config": _jsonable(asdict(self.config))}, indent=2))
-        os.replace(tmp, path)
+        atomic_text(self.out / STATE, json.dumps(self.state | {"config": _jsonable(asdict(self.config))}, indent=2))
 
     def done(self, stage: Stage) -> bool:
         entry = self.state["stages"].get(stage.name, {})
         return entry.get("status") == "done" and all(p.exists() for p in stage.outputs(self))
 
     def run(self) -> dict:
-        self.out.mkdir(parents=True, exist_ok=True)
+        make_folder(self.out, "chain")
         if self.force:
             for path in (p for stage in self.stages for p in stage.outputs(self)):
                 if path.is_dir():
@@ -155,19 +153,32 @@ class Chain:
 
 
 def load_state(source: Path, out: Path, force: bool) -> dict:
-    """The recorded state of ``out`` (fresh with ``force``), refusing a folder that holds another
-    input's chain or files that are not vitrina's (a user's folder is never written into)."""
+    """The recorded state of ``out`` (fresh with ``force``), refusing before any work a folder that cannot
+    be written, holds another input's chain, or holds files and is not a vitrina chain folder (a user's
+    folder is never written into, ``--force`` or not: it redoes only a chain's own stages)."""
     source, out = Path(source), Path(out)
+    check_writable(out, "-o")
+    if out.exists() and not out.is_dir():
+        raise VitrinaError(f"-o {out} is a file; give a folder")
     path = out / STATE
-    if path.exists() and not force:
-        state = json.loads(path.read_text())
-        if state.get("input") != str(source.resolve()):
-            raise VitrinaError(f"{out} holds the chain of {state.get('input')}; choose another -o, "
-                               "or pass --force to start again there")
-        return state
-    others = [p for p in out.iterdir() if p.name != LOG and p.resolve() != source.resolve()] if out.exists() else []
-    if others and not path.exists() and not force:
-        raise VitrinaError(f"{out} exists and is not a vitrina run folder; choose another -o or pass --force")
+    if path.exists():
+        try:
+            state = json.loads(path.read_text(encoding="utf-8"))
+            assert isinstance(state, dict) and isinstance(state.get("stages"), dict)
+        except (OSError, ValueError, AssertionError):
+            if not force:
+                raise VitrinaError(f"{path} is damaged; pass --force to start the chain again there") from None
+            state = {}
+        if not force:
+            if state.get("input") != str(source.resolve()):
+                raise VitrinaError(f"{out} holds the chain of {state.get('input')}; choose another -o, "
+                                   "or pass --force to start again there")
+            return state
+    elif out.exists() and folder_kind(out) != "chain":
+        others = [p.name for p in out.iterdir() if p.name != LOG and p.resolve() != source.resolve()]
+        if others:
+            raise VitrinaError(f"{out} exists and is not a vitrina run folder (it holds {', '.join(sorted(others)[:3])}"
+                               f"{' ...' if len(others) > 3 else ''}); choose another -o")
     return {"input": str(source.resolve()), "stages": {}}
 
 

@@ -19,11 +19,15 @@ from vitrina.bake.sampling import candidate_bricks, has_view_dependence, probe_o
 from vitrina.cameras import Cameras
 from vitrina.evaluate import psnr
 from vitrina.fields.grid import GridField
+from vitrina.memory import check_memory, default_limit
 from vitrina.player import PlayerScene, RenderConfig, SparseLevel, orbit_cameras
 from vitrina.quantize import VIEW_COEFFICIENTS, quantize_density, quantize_rgb, quantize_view
 from vitrina.render import OccupancyGrid, render_rays
 from vitrina.render.fused import render_rays_fused
 
+# a sampled voxel's peak bytes: the raw level (float32 rgba, or + 9 view coefficients), its pruned copy,
+# the quantized one and the check renders' decode
+BAKED_VOXEL_BYTES = {False: 3 * 4 * 4, True: 3 * 13 * 4}
 MAX_HALVINGS = 12  # of the pruning threshold (a factor of 4096) before pruning is given up
 
 
@@ -251,10 +255,13 @@ def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | No
         timings["probe_s"] = round(time.perf_counter() - t0, 2)
     level_reports = []
     view = config.view_dependent and has_view_dependence(field)
-    for k in range(config.levels):
+    grids = [level_grid(box, config.resolution, k, b) for k in range(config.levels)]  # (vs, origin, dims, bricks)
+    masks = [candidate_bricks(occupancy, origin, vs, bricks, b) for vs, origin, _, bricks in grids]
+    occupied = sum(int(m.sum()) for m in masks)
+    check_memory(occupied * b ** 3 * BAKED_VOXEL_BYTES[view], config.max_memory or default_limit(),
+                 f"baking {config.resolution}^3 ({occupied} occupied bricks)", "bake a smaller --resolution or --preset")
+    for k, ((vs, origin, dims, bricks), mask) in enumerate(zip(grids, masks)):
         t = time.perf_counter()
-        vs, origin, dims, bricks = level_grid(box, config.resolution, k, b)
-        mask = candidate_bricks(occupancy, origin, vs, bricks, b)
         values = sample_bricks(field, origin, vs, b, np.argwhere(mask), config.samples, rng, config.chunk_points, view)
         raw.append(_sparse(vs, origin, dims, b, bricks, mask, values))
         log(f"  level {k}: {dims[0]}x{dims[1]}x{dims[2]} voxels of {vs:.4g}, {int(mask.sum())} of "

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from vitrina.asset import MAX_DIM
 from vitrina.errors import VitrinaError
 
 
@@ -61,6 +62,7 @@ class BakeConfig:
     view_dependent: bool = True
     seed: int = 0
     chunk_points: int = 1 << 21  # field samples per evaluation batch (memory bound)
+    max_memory: int | None = None  # bytes the bake may hold at its peak; None: half the machine's RAM
 
     def __post_init__(self):
         if self.resolution < self.brick_size or self.resolution % (1 << (self.levels - 1)):
@@ -68,6 +70,9 @@ class BakeConfig:
                                f"2^(levels-1) = {1 << (self.levels - 1)}")
         if not 1 <= self.levels <= 8 or self.samples < 1 or self.brick_size < 1:
             raise VitrinaError("levels must be 1..8, samples and brick size positive")
+        if self.resolution > MAX_DIM or self.samples > 256 or self.adaptive_samples > 256:
+            raise VitrinaError(f"resolution {self.resolution}, samples {self.samples}: at most {MAX_DIM} voxels a side "
+                               "(the asset's limit) and 256 samples a voxel")
         if len(self.rgb_bits) != 3 or sum(self.rgb_bits) > 16 or min(self.rgb_bits) < 1:
             raise VitrinaError(f"rgb_bits {self.rgb_bits}: three channels of 1-8 bits, 16 bits in all")
 

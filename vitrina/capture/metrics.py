@@ -4,7 +4,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pycolmap
+
+from vitrina.interrupts import import_pycolmap
+
+pycolmap = import_pycolmap()  # keeps SIGTERM vitrina's (see vitrina.interrupts)
 
 
 @dataclass

@@ -23,6 +23,7 @@ from vitrina.capture.depth import sparse_depth
 from vitrina.capture.intake import CaptureError, Log, Shot
 from vitrina.capture.normalize import compute_normalization, normalize_scene
 from vitrina.datasets.transforms import jsonable, replace_dir, write_scene
+from vitrina.outputs import check_folder
 
 REPORT_NAME = "capture_report.json"
 MAX_NAMES_IN_ERROR = 6  # a one-line error names this many images, then counts the rest
@@ -80,10 +81,7 @@ def _check_paths(source: Path, out: Path, overwrite: bool) -> None:
     src, dst = source.resolve(), out.resolve()
     if src == dst or src.is_relative_to(dst):
         raise CaptureError(f"the output {out} would replace the input {source}; choose another output folder")
-    if out.exists() and not out.is_dir():
-        raise CaptureError(f"{out} is a file; choose an output folder")
-    if out.exists() and not overwrite:
-        raise CaptureError(f"{out} exists; choose another output or pass --overwrite")
+    check_folder(out, "scene", overwrite, inputs=[source])
 
 
 def _names(shots: list[Shot], causes: dict[str, str] | None = None) -> str:
@@ -242,8 +240,7 @@ def _write(scene, report: dict, out: Path, overwrite: bool, timings: dict, start
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"
     try:
         write_scene(scene, staging)
-        if out.exists() and not overwrite:  # it appeared while we worked
-            raise CaptureError(f"{out} exists; choose another output or pass --overwrite")
+        check_folder(out, "scene", overwrite)  # again: it may have appeared or changed while we worked
         timings["write"] = time.perf_counter() - stage
         timings["total"] = time.perf_counter() - started
         report["timings_s"] = {k: round(v, 3) for k, v in timings.items()}

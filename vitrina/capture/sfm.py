@@ -16,11 +16,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 
 from vitrina.capture.intake import CaptureError, Log, to_rgb8
 from vitrina.datasets.colmap import read_colmap
 from vitrina.datasets.scene import Scene
+from vitrina.interrupts import import_pycolmap
+
+pycolmap = import_pycolmap()  # keeps SIGTERM vitrina's (see vitrina.interrupts)
 
 MATCHERS = ("exhaustive", "sequential")
 CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE")

@@ -15,8 +15,6 @@ Views are frame indices or frame stems of the run's dataset; clicks are pixels o
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +23,7 @@ import torch
 from vitrina.compose.align import Similarity, fit_similarity, reprojection_error, triangulate
 from vitrina.datasets import Scene, load
 from vitrina.errors import VitrinaError
+from vitrina.outputs import atomic_text, check_folder, make_folder
 from vitrina.render.joint import PlacedField, render_image_joint
 from vitrina.train.checkpoint import load_field
 from vitrina.train.dynamic import background_of, is_dynamic_run, load_dynamic
@@ -100,8 +99,7 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
         raise VitrinaError(f"{dynamic_run} is not a dynamic run (train it with --dynamic)")
     if blend is not None and not 0.0 <= blend <= 1.0:
         raise VitrinaError(f"--blend {blend}: give a weight in [0, 1] (the paper uses 0.95)")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise VitrinaError(f"{out} exists; pass --overwrite to replace it")
+    check_folder(out, "composition", overwrite, inputs=[static_run, dynamic_run, markers_path])
     markers = read_markers(markers_path)
     static_scene = load(_run_data(static_run))
     static_points, static_clicks = marker_points(markers["static"], lambda: static_scene, "static")
@@ -120,13 +118,8 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
               "inliers": inliers.tolist(),
               "alignment": {"rms_3d": float(np.sqrt(np.mean(np.sum((placed - static_points)[inliers] ** 2, -1)))),
                             "reprojection": error}}
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    (tmp / SPEC).write_text(json.dumps(report, indent=2))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    make_folder(out, "composition", replace=True)
+    atomic_text(out / SPEC, json.dumps(report, indent=2))
     return report
 
 

@@ -43,7 +43,9 @@ def read_colmap(path: Path, image_dir: Path | None = None) -> Scene:
 
     Images are looked up in ``image_dir`` or, by default, ``images/`` beside ``sparse/``.
     """
-    import pycolmap
+    from vitrina.interrupts import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     model_dir = find_model(path)
     if model_dir is None:

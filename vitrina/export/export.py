@@ -21,7 +21,7 @@ import numpy as np
 
 from vitrina.errors import VitrinaError
 from vitrina.export.volume import DensityVolume, load_volume
-from vitrina.player.output import atomic_write
+from vitrina.outputs import atomic_file, check_file
 
 FORMATS = ("glb", "ply")
 SOLID_PERCENTILE = 99.9  # of the samples: the density inside solid matter, robust to a few hot voxels
@@ -37,6 +37,7 @@ class ExportConfig:
     level: int = 0  # asset LOD level to export (0: finest)
     min_component: float = 0.01  # GLB: drop connected pieces with fewer than this share of the triangles
     max_points: int = 2_000_000  # PLY: keep at most this many points (evenly strided)
+    max_memory: int | None = None  # bytes the dense volume may take; None: half the machine's RAM
 
     def __post_init__(self):
         if self.format not in FORMATS:
@@ -90,7 +91,13 @@ def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colours: np.nd
 
     rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], 1).astype(np.uint8)
     mesh = trimesh.Trimesh(vertices @ Z_UP_TO_Y_UP.T, faces, vertex_colors=rgba, process=False)
-    atomic_write(out, lambda tmp: mesh.export(tmp, file_type="glb"))
+    from trimesh.exchange.gltf import export_glb
+
+    def sign(tree: dict) -> None:  # the generator names vitrina: what lets --overwrite replace this file
+        tree.setdefault("asset", {})["generator"] = "vitrina"
+
+    with atomic_file(out) as tmp:
+        tmp.write_bytes(export_glb(trimesh.Scene(mesh), tree_postprocessor=sign))
 
 
 def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.ndarray) -> None:
@@ -104,20 +111,17 @@ def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.nd
     for k, name in enumerate(("red", "green", "blue")):
         rows[name] = np.round(colours[:, k] * 255)
     rows["density"] = density
-    atomic_write(out, lambda tmp: PlyData([PlyElement.describe(rows, "vertex")]).write(str(tmp)))
+    with atomic_file(out) as tmp:  # the comment is what lets --overwrite replace this file
+        PlyData([PlyElement.describe(rows, "vertex")], comments=["vitrina point cloud"]).write(str(tmp))
 
 
 def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overwrite: bool = False,
            log=print) -> dict:
     """``vitrina export``: an asset or run -> ``out`` (.glb or .ply); returns what was written."""
     source, out = Path(source), Path(out)
-    if out.exists() and not overwrite:
-        raise VitrinaError(f"{out} exists; choose another name or pass --overwrite")
-    if out.suffix.lower() != f".{config.format}":
-        raise VitrinaError(f"{out}: a {config.format} export needs a .{config.format} file name")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    check_file(out, (f".{config.format}",), overwrite, inputs=[source])
     start = time.perf_counter()
-    volume = load_volume(source, config.level)
+    volume = load_volume(source, config.level, config.max_memory)
     log(f"  {source}: {'x'.join(map(str, volume.sigma.shape))} samples, spacing {volume.spacing.min():.4g}")
     report = {"source": str(source), "out": str(out), "format": config.format}
     if config.format == "glb":

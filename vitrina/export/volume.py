@@ -1,6 +1,7 @@
 """A dense density + colour volume read from an asset or a trained run: what the exporters mesh."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -8,6 +9,7 @@ import numpy as np
 import torch
 
 from vitrina.errors import VitrinaError
+from vitrina.memory import check_memory, default_limit
 
 
 @dataclass
@@ -41,7 +43,13 @@ class DensityVolume:
         return np.clip(rgb / np.maximum(weight, 1e-12)[:, None], 0.0, 1.0)
 
 
-def volume_from_asset(path: Path, level: int = 0) -> DensityVolume:
+# peak bytes a sample of the dense volume costs: sigma and rgb (float32), the colour lookup's weighted
+# copies, the iso percentile's copy and marching cubes' work arrays; a run's grid adds the query points
+ASSET_SAMPLE_BYTES = 48
+RUN_SAMPLE_BYTES = 96
+
+
+def volume_from_asset(path: Path, level: int = 0, max_memory: int | None = None) -> DensityVolume:
     """The voxels of LOD ``level`` of a ``.vitrina`` asset, cropped to its stored bricks (plus one empty
     voxel around them, so surfaces close there)."""
     from vitrina.asset import read_asset
@@ -51,13 +59,16 @@ def volume_from_asset(path: Path, level: int = 0) -> DensityVolume:
     levels = asset.static.levels
     if not 0 <= level < len(levels):
         raise VitrinaError(f"--level {level}: this asset has levels 0 to {len(levels) - 1}")
-    lv = dequantize_level(levels[level])
-    b = lv.brick_size
-    stored = np.argwhere(lv.indirection >= 0)
+    q = levels[level]
+    b = q.brick_size
+    stored = np.argwhere(q.indirection >= 0)
     if not len(stored):
         raise VitrinaError(f"{path}: level {level} stores no bricks; there is nothing to export")
     lo, hi = stored.min(0), stored.max(0) + 1  # brick range
-    shape = tuple((hi - lo) * b + 2)
+    shape = tuple(int(n) for n in (hi - lo) * b + 2)
+    check_memory(math.prod(shape) * ASSET_SAMPLE_BYTES, max_memory or default_limit(),
+                 f"exporting level {level} ({'x'.join(map(str, shape))} voxels)", "export a coarser --level")
+    lv = dequantize_level(q)
     sigma = np.zeros(shape, np.float32)
     rgb = np.zeros(shape + (3,), np.float32)
     for brick in stored:
@@ -71,12 +82,14 @@ def volume_from_asset(path: Path, level: int = 0) -> DensityVolume:
 
 
 @torch.no_grad()
-def volume_from_run(run: Path, chunk: int = 1 << 20) -> DensityVolume:
+def volume_from_run(run: Path, chunk: int = 1 << 20, max_memory: int | None = None) -> DensityVolume:
     """The field of a run folder (or a field ``.pt``) sampled at its own grid vertices."""
     from vitrina.train.checkpoint import load_field
 
     field, _, _ = load_field(run, world_space="be exported")
     r = field.resolution
+    check_memory(r ** 3 * RUN_SAMPLE_BYTES, max_memory or default_limit(), f"exporting a {r}^3 field",
+                 "bake it first and export a coarser --level of the asset")
     box = field.box.numpy().astype(np.float64)
     spacing = (box[1] - box[0]) / (r - 1)
     ticks = [np.arange(r) for _ in range(3)]
@@ -90,11 +103,12 @@ def volume_from_run(run: Path, chunk: int = 1 << 20) -> DensityVolume:
     return DensityVolume(sigma.reshape(r, r, r), rgb.reshape(r, r, r, 3), box[0], spacing, box)
 
 
-def load_volume(source: Path, level: int = 0) -> DensityVolume:
-    """An asset (``.vitrina``) or a run folder / field ``.pt``."""
+def load_volume(source: Path, level: int = 0, max_memory: int | None = None) -> DensityVolume:
+    """An asset (``.vitrina``) or a run folder / field ``.pt``; ``max_memory`` bytes (None: the default
+    limit) bound the dense volume, checked before it is made."""
     source = Path(source)
     if not source.exists():
         raise VitrinaError(f"{source} does not exist: give a .vitrina asset or a run folder from vitrina train")
     if source.is_file() and source.suffix == ".vitrina":
-        return volume_from_asset(source, level)
-    return volume_from_run(source)
+        return volume_from_asset(source, level, max_memory)
+    return volume_from_run(source, max_memory=max_memory)

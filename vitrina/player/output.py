@@ -2,28 +2,54 @@
 from __future__ import annotations
 
 import json
-import os
+import math
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from vitrina.asset import read_asset
+from vitrina.asset import Asset, read_asset
 from vitrina.cameras import Cameras
 from vitrina.errors import VitrinaError
+from vitrina.memory import check_memory, default_limit
+from vitrina.outputs import SIGNATURE, atomic_file, atomic_text, make_folder
 from vitrina.player.cameras import cameras_from_json, orbit_cameras
 from vitrina.player.scene import PlayerScene, RenderConfig
 
 
-def atomic_write(path: Path, write) -> None:
-    """Write through ``write(tmp_path)`` to a temporary name beside ``path``, then rename."""
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+MAX_SIDE = 16384  # pixels: WebGL's common texture limit; bounds a frame's buffers
+PIXEL_BYTES = 64  # a frame's buffers per pixel: the kernel's output and count, the image, its PSNR copies
+VOXEL_BYTES = {False: 2 * 4 * 4, True: 2 * 13 * 4}  # a stored voxel decoded, twice (per level, then the pool)
+
+
+def check_render_options(step_ratio: float, fps: int) -> None:
+    if not math.isfinite(step_ratio) or not 0.01 <= step_ratio <= 100:
+        raise VitrinaError(f"--step-ratio {step_ratio}: give a step between 0.01 and 100 level-0 voxels")
+    if not 1 <= fps <= 240:
+        raise VitrinaError(f"--fps {fps}: give 1 to 240 frames a second")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` -> ``(W, H)``, each side 1 to :data:`MAX_SIDE` pixels."""
     try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+        size = tuple(int(v) for v in text.lower().split("x"))
+        assert len(size) == 2 and min(size) > 0
+    except (ValueError, AssertionError):
+        raise VitrinaError(f"--size {text}: expected WxH, e.g. 720x860") from None
+    if max(size) > MAX_SIDE:
+        raise VitrinaError(f"--size {text}: at most {MAX_SIDE} pixels a side")
+    return size
+
+
+def render_peak_bytes(asset: Asset, cameras: Cameras, video: bool) -> int:
+    """The render's peak memory, estimated before anything is decoded: the decoded brick pool, the
+    largest frame's buffers and, for a video, every frame held until the encoder runs."""
+    levels = [lv for obj in [asset.static, *asset.dynamic] for lv in obj.levels]
+    voxels = sum(lv.brick_count * lv.brick_size ** 3 for lv in levels)
+    pixels = (cameras.width.astype(np.int64) * cameras.height.astype(np.int64))
+    frames = 3 * int(pixels.sum()) if video else 0
+    return voxels * VOXEL_BYTES[any(lv.view is not None for lv in levels)] + PIXEL_BYTES * int(pixels.max()) + frames
 
 
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:
@@ -68,13 +94,22 @@ def data_times(data: Path | None, split: str = "test", every: int = 8):
 
 def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str], ground_truth=None,
                  background=None, config: RenderConfig = RenderConfig(), fps: int = 30, log=print,
-                 times=None) -> dict:
+                 times=None, max_memory: int | None = None) -> dict:
     """Render every camera; ``out`` is a folder (``<stem>.png`` and ``render.json``) or an ``.mp4``.
     Returns the summary (per-frame ms, samples per ray, PSNR against ``ground_truth(k)`` when given).
 
     Dynamic objects are shown at ``times[k]`` (normalised clip time, a dataset frame's ``time``) for
-    camera k, or without ``times`` at ``k / fps`` seconds of playback (an orbit video animates)."""
+    camera k, or without ``times`` at ``k / fps`` seconds of playback (an orbit video animates).
+    ``out`` was checked by the caller (:func:`vitrina.outputs.check_file` / ``check_folder``)."""
     asset = read_asset(asset_path)
+    out = Path(out)
+    video = out.suffix.lower() == ".mp4"
+    if max(int(cameras.width.max()), int(cameras.height.max())) > MAX_SIDE:
+        raise VitrinaError(f"a camera is {int(cameras.width.max())}x{int(cameras.height.max())}: at most {MAX_SIDE} "
+                           "pixels a side")
+    check_memory(render_peak_bytes(asset, cameras, video), max_memory or default_limit(),
+                 f"rendering {len(cameras)} frame(s) of up to {int(cameras.width.max())}x{int(cameras.height.max())}",
+                 "render fewer or smaller frames, or PNG frames instead of a video")
     if asset.dynamic:
         from vitrina.player.dynamic import AnimatedScene
 
@@ -84,11 +119,10 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
     else:
         static = PlayerScene.from_asset(asset)
         scene_at = lambda k: static  # noqa: E731
-    out = Path(out)
-    video = out.suffix.lower() == ".mp4"
     if video and ground_truth is not None:
         ground_truth = None  # a video is for looking at; per-frame PSNR goes with PNG output
-    (out.parent if video else out).mkdir(parents=True, exist_ok=True)
+    if not video:
+        make_folder(out, "frames", replace=True)
     frames, records = [], []
     for k in range(len(cameras)):
         result = scene_at(k).render(cameras, k, config, background)
@@ -102,7 +136,8 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
         if video:
             frames.append(image)
         else:
-            atomic_write(out / f"{stems[k]}.png", lambda p, im=image: Image.fromarray(im).save(p, format="PNG"))
+            with atomic_file(out / f"{stems[k]}.png") as tmp:
+                Image.fromarray(image).save(tmp, format="PNG")
         records.append(record)
         log(f"  {stems[k]}: {record['ms']:.0f} ms, {record['samples_per_ray']:.1f} samples/ray"
             + (f", PSNR {record['psnr']:.2f} dB" if "psnr" in record else ""))
@@ -115,7 +150,7 @@ def render_asset(asset_path: Path, out: Path, cameras: Cameras, stems: list[str]
     if ground_truth is not None:
         summary["psnr_mean"] = round(float(np.mean([r["psnr"] for r in records])), 3)
     if not video:
-        atomic_write(out / "render.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+        atomic_text(out / "render.json", json.dumps(summary, indent=2))
     return summary
 
 
@@ -127,10 +162,8 @@ def _write_mp4(path: Path, frames: list[np.ndarray], fps: int) -> None:
         raise VitrinaError("writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
                            "or give a folder for PNG frames") from None
 
-    def write(tmp: Path):
+    with atomic_file(path) as tmp:
         with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=8, macro_block_size=2,
-                                pixelformat="yuv420p") as writer:
+                                pixelformat="yuv420p", output_params=["-metadata", f"comment={SIGNATURE}"]) as writer:
             for frame in frames:
                 writer.append_data(frame)
-
-    atomic_write(path, write)

@@ -15,6 +15,7 @@ import numpy as np
 
 from vitrina.datasets.scene import SEMANTIC_CLASSES, Scene
 from vitrina.datasets.transforms import jsonable, read_json, save_png, write_scene
+from vitrina.outputs import check_folder
 from vitrina.segment.masks import SegmentError, is_semantic
 from vitrina.segment.pipeline import Segmentation
 
@@ -39,9 +40,7 @@ def check_destination(scene: Scene, out: Path | None = None, overwrite: bool = F
     target = out.resolve()
     if root is not None and (root.is_relative_to(target) or target.is_relative_to(root)):
         raise SegmentError(f"the output {out} would overlap the dataset {scene.root}; choose a folder outside it")
-    if out.exists() and not overwrite:
-        raise SegmentError(f"{out} exists; choose another output or pass --overwrite")
-    return out
+    return check_folder(out, "scene", overwrite)
 
 
 def save(scene: Scene, seg: Segmentation, out: Path | None = None, overwrite: bool = False) -> Path:

@@ -1,6 +1,8 @@
-"""Field checkpoints: one ``.pt`` file holding the field's config, box, resolution, tensors (a sparse
-grid's compact rows and its index) and the occupancy grid, written atomically (temp file + rename) so an
-interrupted save never corrupts a run."""
+"""Checkpoints of a run folder: ``checkpoints/field.pt`` (the field's config, box, resolution, tensors -- a
+sparse grid's compact rows and its index -- and the occupancy grid: what bake, eval and export read) and
+``checkpoints/trainer.pt`` (optimiser and schedule state, for ``--resume``). Both are written to temporary
+names, then renamed into place together with Ctrl-C held off, so an interrupt at any moment leaves the
+previous pair or the new one, and both name the same step."""
 from __future__ import annotations
 
 import os
@@ -10,6 +12,7 @@ from pathlib import Path
 import torch
 
 from vitrina.errors import VitrinaError
+from vitrina.interrupts import deferred
 from vitrina.fields.grid import GridField, GridFieldConfig
 from vitrina.render import OccupancyGrid
 from vitrina.render.ndc import NDC
@@ -17,10 +20,8 @@ from vitrina.render.ndc import NDC
 CHECKPOINT_VERSION = 1
 
 
-def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = None, extra: dict | None = None) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
+def _field_state(field: GridField, occupancy: OccupancyGrid | None, extra: dict | None) -> dict:
+    return {
         "version": CHECKPOINT_VERSION,
         "kind": "grid",
         "config": asdict(field.config),
@@ -33,10 +34,57 @@ def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = N
         "occupancy": None if occupancy is None else occupancy.occupied.clone(),
         "extra": extra or {},
     }
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+
+
+def save_field(path: Path, field: GridField, occupancy: OccupancyGrid | None = None, extra: dict | None = None) -> Path:
+    """The field alone (no trainer state), atomically."""
+    path = Path(path)
+    _commit({path: _field_state(field, occupancy, extra)})
     return path
+
+
+def _commit(states: dict[Path, dict]) -> None:
+    """Write each state to a temporary name beside its path, then rename them all into place with
+    interrupts held off; temporary files never outlive the call."""
+    temps = {path: path.with_name(f".{path.name}.tmp-{os.getpid()}") for path in states}
+    try:
+        for path, state in states.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(state, temps[path])
+        with deferred():
+            for path, tmp in temps.items():
+                os.replace(tmp, path)
+    finally:
+        for tmp in temps.values():
+            tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(run: Path, field: GridField, occupancy: OccupancyGrid | None, extra: dict,
+                    trainer_state: dict) -> int:
+    """Write the run's checkpoint pair and return its step (``extra["step"]``, the trainer state's too)."""
+    folder = Path(run) / "checkpoints"
+    _commit({folder / "field.pt": _field_state(field, occupancy, extra),
+             folder / "trainer.pt": trainer_state})
+    return int(extra["step"])
+
+
+def load_checkpoint(run: Path, resume_hint: str) -> tuple[GridField, OccupancyGrid | None, dict, dict]:
+    """``(field (sparse), occupancy, extra, trainer state)`` of the run folder's checkpoint pair, for
+    ``--resume``; one line when there is none to resume from, or the pair does not belong together."""
+    folder = Path(run) / "checkpoints"
+    if not (folder / "field.pt").exists() or not (folder / "trainer.pt").exists():
+        raise VitrinaError(f"nothing to resume in {run}: it has no checkpoint (training stopped before its first "
+                           f"one); start again with {resume_hint}")
+    field, occupancy, extra = load_field(folder / "field.pt", sparse=True)
+    try:
+        trainer_state = torch.load(folder / "trainer.pt", map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several types for damaged files
+        raise VitrinaError(f"cannot read {folder / 'trainer.pt'} ({exc}); start again with {resume_hint}") from None
+    step = trainer_state.get("step") if isinstance(trainer_state, dict) else None
+    if step is None or step != extra.get("step"):
+        raise VitrinaError(f"{folder}: field.pt (step {extra.get('step')}) and trainer.pt (step {step}) do not "
+                           f"belong together; start again with {resume_hint}")
+    return field, occupancy, extra, trainer_state
 
 
 def load_field(path: Path, sparse: bool = False, world_space: str | None = None) -> tuple[GridField, OccupancyGrid | None, dict]:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -27,11 +26,13 @@ from vitrina.fields.background import EnvironmentMap
 from vitrina.fields.deformation import (DeformationField, DeformationFieldConfig, DeformedField, DynamicRegion,
                                         TimeAppearance, region_from_masks, temporal_loss)
 from vitrina.fields.grid import GridFieldConfig
+from vitrina.priors import GeometryPriorConfig
 from vitrina.fields.regularizers import add_tv_grad
 from vitrina.render.deformed import render_image_deformed, render_rays_deformed
 from vitrina.render.joint import PlacedField
-from vitrina.train.checkpoint import load_field, save_field
-from vitrina.train.run import _write_json, choose_views, evaluate_frames
+from vitrina.outputs import atomic_text, make_folder
+from vitrina.train.checkpoint import load_checkpoint, load_field
+from vitrina.train.run import choose_views, evaluate_frames, interrupted, open_run, save_run_checkpoint
 from vitrina.train.trainer import TrainConfig, Trainer
 
 
@@ -107,7 +108,9 @@ def config_from_dict(d: dict) -> DynamicTrainConfig:
     d = dict(d)
     d["field"] = GridFieldConfig(**d.get("field", {}))
     d["deformation"] = DeformationFieldConfig(**d.get("deformation", {}))
-    for key in ("resolution_schedule", "region_box", "dynamic_labels", "matte_colour"):
+    if isinstance(d.get("prior"), dict):
+        d["prior"] = GeometryPriorConfig(**d["prior"])
+    for key in ("resolution_schedule", "phases", "region_box", "dynamic_labels", "matte_colour"):
         if d.get(key) is not None:
             d[key] = tuple(tuple(x) if isinstance(x, list) else x for x in d[key])
     return DynamicTrainConfig(**d)
@@ -328,16 +331,8 @@ def train_dynamic(scene: Scene, config: DynamicTrainConfig, train_frames=None, l
 # ---- run folders -----------------------------------------------------------------------------------------
 
 
-def save_dynamic_checkpoint(out: Path, trainer: DynamicTrainer) -> None:
-    envmap = None if trainer.envmap is None else trainer.envmap.logits.detach().clone()
-    seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
-    save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
-               {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
-                "background_seen": seen, "step_ratio": trainer.step_ratio, "early_stop": trainer.config.early_stop,
-                "dynamic": trainer.dynamic_state()})
-    tmp = out / "checkpoints" / ".trainer.pt.tmp"
-    torch.save(trainer.state_dict(), tmp)
-    tmp.replace(out / "checkpoints" / "trainer.pt")
+def save_dynamic_checkpoint(out: Path, trainer: DynamicTrainer) -> int:
+    return save_run_checkpoint(out, trainer, {"dynamic": trainer.dynamic_state()})
 
 
 def is_dynamic_run(run: Path) -> bool:
@@ -427,52 +422,57 @@ def train_dynamic_run(data: Path, out: Path, config: DynamicTrainConfig, train_v
                       checkpoint_every: int = 500, max_renders: int = 8, log=print) -> dict:
     """``vitrina train --dynamic``: train on the clip at ``data`` into the run folder ``out``."""
     out = Path(out)
-    if resume:
-        if not is_dynamic_run(out):
-            raise VitrinaError(f"nothing dynamic to resume in {out}")
-        saved = json.loads((out / "config.json").read_text())
+    saved = open_run(out, data, resume, overwrite, kind_flag=" --dynamic")
+    if saved is not None:
+        if saved.get("kind") != "dynamic":
+            raise VitrinaError(f"{out} is a static run; resume it without --dynamic")
         data, config = Path(saved["data"]), config_from_dict(saved["train"])
-        train_views, holdout_views = saved["train_views_spec"], saved["holdout_views_spec"]
-    elif out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise VitrinaError(f"{out} exists; resume it with --resume, or pass --overwrite to start again")
-        shutil.rmtree(out)
+        train_views, holdout_views = saved.get("train_views_spec"), saved.get("holdout_views_spec")
+    resume_cmd = f"vitrina train {data} --dynamic -o {out} --resume"
+    restart_cmd = f"vitrina train {data} --dynamic -o {out} --overwrite"
     scene = load_dynamic_scene(data, config.image_scale)
     train, holdout = choose_views(scene, train_views, holdout_views)
     if config.matte:
         scene = matte_scene(scene, dynamic_labels(scene, config.dynamic_labels), config.matte_colour, data, train)
         config = replace(config, matte_colour=tuple(float(c) for c in scene.background), background="constant")
         log(f"matted onto {list(config.matte_colour)}: the product alone, on a constant background")
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if not resume:
-        _write_json(out / "config.json", {
+        make_folder(out, "run", replace=True)  # the inputs are good: only now may an old run go
+        (out / "checkpoints").mkdir()
+        atomic_text(out / "config.json", json.dumps({
             "kind": "dynamic", "data": str(Path(data).resolve()), "format": scene.format,
             "train_views_spec": train_views, "holdout_views_spec": holdout_views, "train_frames": train.tolist(),
-            "holdout_frames": holdout.tolist(), "train": asdict(config)})
+            "holdout_frames": holdout.tolist(), "train": asdict(config)}, indent=2))
     log(f"{scene.format} clip: {len(train)} training frames, {len(holdout)} held out; "
         f"budget {config.budget_minutes:g} min / {config.max_steps} steps")
     trainer = DynamicTrainer(scene, config, train, log=log)
-    if resume and (out / "checkpoints" / "trainer.pt").exists():
-        field_, occupancy, extra = load_field(out)
-        trainer.load_state(field_, occupancy, torch.load(out / "checkpoints" / "trainer.pt", weights_only=False),
-                           extra["dynamic"])
+    saved_step = None
+    if resume:
+        field_, occupancy, extra, state = load_checkpoint(out, restart_cmd)
+        if extra.get("dynamic") is None:
+            raise VitrinaError(f"{out}'s checkpoint holds no deformation field; start again with {restart_cmd}")
+        trainer.load_state(field_.densified(), occupancy, state, extra["dynamic"])
+        saved_step = trainer.step
         log(f"resumed at step {trainer.step} ({trainer.elapsed:.0f} s trained)")
+
+    def on_checkpoint(t: DynamicTrainer):
+        nonlocal saved_step
+        saved_step = save_dynamic_checkpoint(out, t)
+
     with open(out / "metrics.jsonl", "a") as metrics:
         def on_log(record):
             metrics.write(json.dumps(record) + "\n")
             metrics.flush()
 
         try:
-            trainer.fit(on_log=on_log, on_checkpoint=lambda t: save_dynamic_checkpoint(out, t),
-                        checkpoint_every=checkpoint_every)
+            trainer.fit(on_log=on_log, on_checkpoint=on_checkpoint, checkpoint_every=checkpoint_every)
         except KeyboardInterrupt:
-            raise VitrinaError(f"interrupted at step {trainer.step}; checkpoint saved, continue with: "
-                               f"vitrina train {data} --dynamic -o {out} --resume") from None
+            raise interrupted(trainer.step, saved_step, resume_cmd, restart_cmd) from None
     summary = {"steps": trainer.step, "seconds": round(trainer.elapsed, 1), "parameters": trainer.dynamic_field.parameter_count}
     if len(holdout):
         summary |= evaluate_frames(lambda cameras, i: trainer.render_frame(int(i)), scene, holdout[:max_renders],
                                    out / "renders")
-    _write_json(out / "summary.json", summary)
+    atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 

@@ -9,8 +9,6 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -25,7 +23,8 @@ from vitrina.fields.background import EnvironmentMap
 from vitrina.fields.grid import GridFieldConfig
 from vitrina.priors import GeometryPriorConfig
 from vitrina.render.views import render_image
-from vitrina.train.checkpoint import load_field, save_field
+from vitrina.outputs import atomic_file, atomic_text, check_folder, make_folder
+from vitrina.train.checkpoint import load_checkpoint, load_field, save_checkpoint
 from vitrina.train.trainer import TrainConfig, Trainer
 
 
@@ -66,12 +65,6 @@ def config_from_dict(d: dict) -> TrainConfig:
     return TrainConfig(**d)
 
 
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def choose_views(scene: Scene, train_views: str | None, holdout_views: str | None) -> tuple[np.ndarray, np.ndarray]:
     """Frame indices (into the scene) to train on and to render at the end.
 
@@ -92,73 +85,103 @@ def choose_views(scene: Scene, train_views: str | None, holdout_views: str | Non
     return train, holdout
 
 
+def read_run_config(run: Path) -> dict:
+    """A run folder's ``config.json``, or one line saying why there is none to read."""
+    try:
+        saved = json.loads((Path(run) / "config.json").read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise VitrinaError(f"{run} is not a run folder: no config.json (train one with vitrina train)") from None
+    except (OSError, ValueError) as exc:
+        raise VitrinaError(f"{run}/config.json cannot be read ({exc}); train the run again") from None
+    if not isinstance(saved, dict) or not isinstance(saved.get("train"), dict) or "data" not in saved:
+        raise VitrinaError(f"{run}/config.json is not a vitrina run's config; train the run again")
+    return saved
+
+
+def open_run(out: Path, data: Path, resume: bool, overwrite: bool, kind_flag: str = "") -> dict | None:
+    """Check the run folder ``out`` before any work: for ``resume`` its saved config (returned), else that
+    it can be written (``overwrite`` replaces only a run vitrina wrote). Nothing is deleted here."""
+    out = Path(out)
+    if resume:
+        if not out.is_dir():
+            raise VitrinaError(f"nothing to resume: {out} does not exist")
+        return read_run_config(out)
+    check_folder(out, "run", overwrite, inputs=[data], also=f" (or continue it with vitrina train {data}{kind_flag} "
+                                                              f"-o {out} --resume)")
+    return None
+
+
+def interrupted(step: int, saved_step: int | None, resume: str, restart: str) -> VitrinaError:
+    """The one line for a Ctrl-C (or SIGTERM): what is on disk, and how to go on."""
+    if saved_step is None:
+        return VitrinaError(f"interrupted at step {step}, before any checkpoint was written; start again with "
+                            f"{restart}")
+    where = "saved" if saved_step == step else f"not saved (interrupted again while writing it); the one from step " \
+                                                f"{saved_step} is kept"
+    return VitrinaError(f"interrupted at step {step}; checkpoint {where}; continue with: {resume}")
+
+
 def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | None = None,
               holdout_views: str | None = None, resume: bool = False, overwrite: bool = False,
               checkpoint_every: int = 500, max_renders: int = 8, log=print) -> dict:
     """Train on the dataset at ``data`` into the run folder ``out``; returns the run summary."""
     out = Path(out)
-    if resume:
-        if not (out / "config.json").exists():
-            raise VitrinaError(f"nothing to resume in {out}: no config.json")
-        saved = json.loads((out / "config.json").read_text())
+    saved = open_run(out, data, resume, overwrite)
+    if saved is not None:
+        if saved.get("kind") == "dynamic":
+            raise VitrinaError(f"{out} is a dynamic run; resume it with vitrina train --dynamic --resume")
         data, config = Path(saved["data"]), config_from_dict(saved["train"])
-        train_views, holdout_views = saved["train_views_spec"], saved["holdout_views_spec"]
-    elif out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise VitrinaError(f"{out} exists; resume it with --resume, or pass --overwrite to start again")
-        shutil.rmtree(out)
+        train_views, holdout_views = saved.get("train_views_spec"), saved.get("holdout_views_spec")
+    resume_cmd, restart_cmd = f"vitrina train {data} -o {out} --resume", f"vitrina train {data} -o {out} --overwrite"
     scene = load(data)
     train, holdout = choose_views(scene, train_views, holdout_views)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "checkpoints").mkdir(exist_ok=True)
     if not resume:
-        _write_json(out / "config.json", {
+        make_folder(out, "run", replace=True)  # the inputs are good: only now may an old run go
+        (out / "checkpoints").mkdir()
+        atomic_text(out / "config.json", json.dumps({
             "data": str(Path(data).resolve()), "format": scene.format, "train_views_spec": train_views,
             "holdout_views_spec": holdout_views, "train_frames": train.tolist(), "holdout_frames": holdout.tolist(),
-            "train": asdict(config)})
+            "train": asdict(config)}, indent=2))
     log(f"{scene.format} scene: {len(train)} training views, {len(holdout)} held out; "
         f"budget {config.budget_minutes:g} min / {config.max_steps} steps")
     trainer = Trainer(scene, config, train, log=lambda record: None)
     for note in trainer.notes:
         log(note)
-    if resume and (out / "checkpoints" / "trainer.pt").exists():
-        field, occupancy, _ = load_field(out, sparse=True)
-        trainer.load_state(field, occupancy, torch.load(out / "checkpoints" / "trainer.pt", weights_only=False))
+    saved_step = None
+    if resume:
+        field, occupancy, _, state = load_checkpoint(out, restart_cmd)
+        trainer.load_state(field, occupancy, state)
+        saved_step = trainer.step
         log(f"resumed at step {trainer.step} ({trainer.elapsed:.0f} s trained)")
-    metrics = open(out / "metrics.jsonl", "a")
-
-    def on_log(record):
-        metrics.write(json.dumps(record) + "\n")
-        metrics.flush()
-        log(record)
 
     def on_checkpoint(t: Trainer):
-        save_checkpoint(out, t)
+        nonlocal saved_step
+        saved_step = save_run_checkpoint(out, t)
 
-    try:
-        trainer.fit(on_log=on_log, on_checkpoint=on_checkpoint, checkpoint_every=checkpoint_every)
-    except KeyboardInterrupt:
-        metrics.close()
-        raise VitrinaError(f"interrupted at step {trainer.step}; checkpoint saved, continue with: "
-                           f"vitrina train {data} -o {out} --resume") from None
-    metrics.close()
+    with open(out / "metrics.jsonl", "a") as metrics:
+        def on_log(record):
+            metrics.write(json.dumps(record) + "\n")
+            metrics.flush()
+            log(record)
+
+        try:
+            trainer.fit(on_log=on_log, on_checkpoint=on_checkpoint, checkpoint_every=checkpoint_every)
+        except KeyboardInterrupt:
+            raise interrupted(trainer.step, saved_step, resume_cmd, restart_cmd) from None
     summary = {"steps": trainer.step, "seconds": round(trainer.elapsed, 1)}
     if len(holdout):
         summary |= evaluate_frames(trainer_renderer(trainer), scene, holdout[:max_renders], out / "renders")
-    _write_json(out / "summary.json", summary)
+    atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 
-def save_checkpoint(out: Path, trainer: Trainer) -> None:
+def save_run_checkpoint(out: Path, trainer: Trainer, extra: dict | None = None) -> int:
+    """The trainer's checkpoint pair in the run folder ``out`` (``extra``: more metadata); its step."""
     envmap = None if trainer.envmap is None else trainer.envmap.logits.detach().clone()
     seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
-    save_field(out / "checkpoints" / "field.pt", trainer.field, trainer.occupancy,
-               {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
-                "background_seen": seen, "step_ratio": trainer.step_ratio,
-                "early_stop": trainer.config.early_stop})
-    tmp = out / "checkpoints" / f".trainer.pt.tmp-{os.getpid()}"
-    torch.save(trainer.state_dict(), tmp)
-    os.replace(tmp, out / "checkpoints" / "trainer.pt")
+    meta = {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
+            "background_seen": seen, "step_ratio": trainer.step_ratio, "early_stop": trainer.config.early_stop}
+    return save_checkpoint(out, trainer.field, trainer.occupancy, meta | (extra or {}), trainer.state_dict())
 
 
 def trainer_renderer(trainer: Trainer):
@@ -184,14 +207,14 @@ def run_renderer(run: Path):
 def evaluate_frames(render, scene: Scene, frames, out_dir: Path) -> dict:
     """Render ``frames`` of ``scene`` to ``out_dir/<frame stem>.png`` and write ``metrics.json``
     (PSNR and SSIM per frame and their means; LPIPS marked unavailable when it cannot load)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = make_folder(out_dir, "frames", replace=True)
     names = scene.frame_names()
     per_frame = {}
     for i in frames:
         i = int(i)
         image, reference = render(scene.cameras, i), scene.load_image(i)
-        Image.fromarray(np.round(image * 255).astype(np.uint8)).save(out_dir / f"{names[i]}.png")
+        with atomic_file(out_dir / f"{names[i]}.png") as tmp:
+            Image.fromarray(np.round(image * 255).astype(np.uint8)).save(tmp, format="PNG")
         per_frame[names[i]] = {"psnr": round(psnr(image, reference), 4), "ssim": round(ssim(image, reference), 5)}
     result = {
         "frames": per_frame,
@@ -200,7 +223,7 @@ def evaluate_frames(render, scene: Scene, frames, out_dir: Path) -> dict:
         "lpips": "unavailable: the lpips package needs torchvision, which cannot be installed here"
         if not lpips_available() else "not computed",
     }
-    _write_json(out_dir / "metrics.json", result)
+    atomic_text(out_dir / "metrics.json", json.dumps(result, indent=2))
     return {"psnr": result["psnr"], "ssim": result["ssim"]}
 
 
