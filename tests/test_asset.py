@@ -1,14 +1,20 @@
-"""The .vitrina format: exact byte round trip, layout rules, and a reader that refuses damaged files
-with one line (a fuzzer feeds it hundreds of mutated files: no crash, no hang)."""
+"""The .vitrina format: exact byte round trip, layout rules, checksums, and a reader that refuses damaged
+files with one line (fuzzers feed it hundreds of mutated files: no crash, no hang, no large allocation)."""
 import json
 import struct
+import subprocess
+import sys
 import time
+import tracemalloc
+import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from vitrina.asset import ALIGN, MAGIC, Asset, Deformation, DynamicObject, QuantizedLevel, StaticObject, \
-    asset_bytes, parse_asset, read_asset, write_asset
+from _asset_files import chunk_data, mutations, pack, repack, reseal
+from vitrina.asset import ALIGN, DENSE_BYTES_PER_VOXEL, MAGIC, Asset, Deformation, DynamicObject, QuantizedLevel, \
+    StaticObject, asset_bytes, parse_asset, read_asset, write_asset
 from vitrina.cameras import Cameras, look_at
 from vitrina.errors import VitrinaError
 from vitrina.player import PlayerScene, RenderConfig
@@ -83,13 +89,17 @@ def test_view_dependent_colour_round_trips_and_old_fields_stay_put(tmp_path):
 def test_layout_header_chunks_and_alignment():
     data = asset_bytes(random_asset())
     magic, version, total = struct.unpack_from("<4sII", data, 0)
-    assert (magic, version, total) == (MAGIC, 1, len(data))
+    assert (magic, version, total) == (MAGIC, 2, len(data))
     json_len, kind = struct.unpack_from("<I4s", data, 12)
     assert kind == b"JSON"
     doc = json.loads(data[20:20 + json_len])
     bin_len, kind = struct.unpack_from("<I4s", data, 20 + json_len)
     bin_start = 28 + json_len
-    assert kind == b"BIN\x00" and bin_start % ALIGN == 0 and bin_start + bin_len == len(data)
+    assert kind == b"BIN\x00" and bin_start % ALIGN == 0
+    # the CRC chunk closes the file: CRC-32 of the JSON chunk's data, then of the BIN chunk's
+    crc_len, kind, crc_json, crc_bin = struct.unpack_from("<I4sII", data, bin_start + bin_len)
+    assert (crc_len, kind) == (8, b"CRC\x00") and bin_start + bin_len + 16 == len(data)
+    assert crc_json == zlib.crc32(data[20:20 + json_len]) and crc_bin == zlib.crc32(data[bin_start:bin_start + bin_len])
     level = doc["objects"][0]["levels"][0]
     view = doc["views"][level["indirection"]]
     assert view["offset"] % ALIGN == 0
@@ -108,23 +118,35 @@ def one_line_error(data: bytes) -> str:
 def test_reader_refuses_bad_magic_version_and_truncation(tmp_path):
     data = asset_bytes(random_asset())
     assert "magic" in one_line_error(b"GLTF" + data[4:])
-    newer = data[:4] + struct.pack("<I", 2) + data[8:]
-    assert "version 2" in one_line_error(newer)
+    newer = data[:4] + struct.pack("<I", 3) + data[8:]
+    assert "version 3" in one_line_error(newer)
     assert "truncated" in one_line_error(data[:-100])
     assert "magic" in one_line_error(b"")
     with pytest.raises(VitrinaError, match="no asset at"):
         read_asset(tmp_path / "missing.vitrina")
+    for not_a_file in (tmp_path, Path("/dev/zero")):  # a device never ends: refused before it is read
+        with pytest.raises(VitrinaError, match="folder|not a regular file"):
+            read_asset(not_a_file)
 
 
-def repack(doc: dict, data: bytes) -> bytes:
-    """A file with the JSON chunk replaced (lengths and alignment fixed), to reach the deeper checks."""
-    json_len = struct.unpack_from("<I", data, 12)[0]
-    binary = data[28 + json_len:]
-    text = json.dumps(doc, separators=(",", ":")).encode()
-    text += b" " * ((-(28 + len(text))) % ALIGN)
-    return b"".join([struct.pack("<4sII", MAGIC, 1, 28 + len(text) + len(binary)),
-                     struct.pack("<I4s", len(text), b"JSON"), text, struct.pack("<I4s", len(binary), b"BIN\x00"),
-                     binary])
+def test_checksums_catch_bit_rot_and_version_1_still_reads():
+    data = asset_bytes(random_asset())
+    text, binary = chunk_data(data)
+    for offset, chunk in ((28 + len(text) + len(binary) // 2, "BIN"), (20 + len(text) // 2, "JSON"),
+                          (len(data) - 1, "BIN"), (len(data) - 5, "JSON")):
+        rotten = bytearray(data)
+        rotten[offset] ^= 0x10  # one bit: values, structure and lengths all still plausible
+        message = one_line_error(bytes(rotten))
+        assert f"{chunk} chunk checksum mismatch" in message and "bake it again" in message, message
+    # a version 1 file (no CRC chunk) reads as before, to the same asset
+    old = pack(text, binary, version=1)
+    assert asset_bytes(parse_asset(old)) == data
+    # a version 2 file whose header says 1 has a CRC chunk no version 1 file has: refused, not misread
+    downgraded = data[:4] + struct.pack("<I", 1) + data[8:]
+    assert "stray bytes" in one_line_error(downgraded)
+    # and the version 2 layout demands its CRC chunk
+    assert "ends before the CRC chunk" in one_line_error(pack(text, binary, version=1)[:4] + struct.pack("<I", 2) +
+                                                          old[8:])
 
 
 def test_reader_checks_offsets_ranges_and_consistency():
@@ -149,13 +171,14 @@ def test_reader_checks_offsets_ranges_and_consistency():
         level = mutated["objects"][0]["levels"][0]
         mutate(mutated)
         assert expected in one_line_error(repack(mutated, data)), expected
-    nan = repack(doc, data).replace(b'"density_gamma":0.8', b'"density_gamma":NaN', 1)
+    clean = repack(doc, data)
+    nan = reseal(clean.replace(b'"density_gamma":0.8', b'"density_gamma":NaN', 1), clean)
     assert "NaN" in one_line_error(nan)
     # an indirection entry pointing past the pool: caught before the player could read out of bounds
     bad = bytearray(data)
     view = doc["views"][doc["objects"][0]["levels"][0]["indirection"]]
     struct.pack_into("<i", bad, 28 + struct.unpack_from("<I", data, 12)[0] + view["offset"], 10 ** 6)
-    assert "points outside" in one_line_error(bytes(bad))
+    assert "points outside" in one_line_error(reseal(bytes(bad), data))
 
 
 def test_reader_checks_the_view_dependent_colour():
@@ -190,8 +213,9 @@ def test_unknown_objects_are_skipped_not_refused():
 
 
 def test_fuzzed_files_never_crash_or_hang():
-    """300 mutations (byte flips, truncations, splices, JSON value edits): each file is refused with
-    one VitrinaError line, or it loads and the player renders it."""
+    """300 mutations (byte flips, truncations, splices, JSON value edits; checksums recomputed, so that
+    the checks behind them see the change): each file is refused with one VitrinaError line, or it
+    loads and the player renders it."""
     rng = np.random.default_rng(7)
     asset = random_asset()
     asset.static.levels = asset.static.levels[:2]
@@ -211,7 +235,7 @@ def test_fuzzed_files_never_crash_or_hang():
             buf = bytearray(data)
             for pos in rng.integers(0, len(buf), rng.integers(1, 9)):
                 buf[pos] = rng.integers(0, 256)
-            mutated = bytes(buf)
+            mutated = reseal(bytes(buf), data)
         elif kind == 1:  # truncate or extend
             cut = int(rng.integers(0, len(data)))
             mutated = data[:cut] if trial % 8 == 1 else data + bytes(int(rng.integers(1, 64)))
@@ -219,7 +243,7 @@ def test_fuzzed_files_never_crash_or_hang():
             buf = bytearray(data)
             for pos in rng.integers(20, 20 + json_len, rng.integers(1, 4)):
                 buf[pos] = int(rng.choice(list(b'0123456789-.e[]{}",:')))
-            mutated = bytes(buf)
+            mutated = reseal(bytes(buf), data)
         else:  # one JSON value replaced by a weird one, lengths kept valid
             mutated_doc = json.loads(json.dumps(doc))
             node, path = mutated_doc, []
@@ -248,3 +272,99 @@ def test_fuzzed_files_never_crash_or_hang():
     # a 12x12 render of a 2-level asset takes milliseconds: seconds would mean a runaway march
     assert slowest < 5.0, f"the reader or player hangs on some input ({slowest:.1f} s for one file)"
     assert outcomes["refused"] > 100 and outcomes["rendered"] > 20, outcomes
+
+
+def sparse_giant(brick: int = 64) -> Asset:
+    """One 4096^3 level (the format's largest) over BOX that stores 2 bricks: legitimately sparse."""
+    bricks = (4096 // brick,) * 3
+    ind = np.full(bricks, -1, np.int32)
+    ind[0, 0, 0], ind[-1, -1, -1] = 0, 1
+    rgb = np.full((2, brick, brick, brick), 0x7BEF, np.uint16)
+    density = np.full((2, brick, brick, brick), 200, np.uint8)
+    level = QuantizedLevel(2.0 / 4096, BOX[0], (4096,) * 3, brick, ind, rgb, density)
+    return Asset(BOX, (1.0, 1.0, 1.0), StaticObject([level], []))
+
+
+def test_declared_sizes_are_bounded_by_the_file_before_any_array_exists():
+    data = asset_bytes(sparse_giant())  # 2.5 MiB: a 1 MiB indirection grid, 2 bricks of 64^3
+    tracemalloc.start()
+    try:
+        asset = parse_asset(data)  # views into data: read without copying a declared size
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, peak
+    # what a dense decode of it would need: the figure export / render check against their memory limit
+    assert asset.dense_bytes(0) == 4096 ** 3 * DENSE_BYTES_PER_VOXEL == 4096 ** 3 * 16
+    assert random_asset().dense_bytes(2) == 8 ** 3 * 16
+    with pytest.raises(VitrinaError, match="levels 0 to 0"):
+        asset.dense_bytes(1)
+    # the same file declaring bricks of 8: a 512^3 int32 grid (512 MiB) cannot be in 2.5 MiB
+    doc = json.loads(chunk_data(data)[0])
+    doc["objects"][0]["levels"][0].update(brick_size=8, bricks=[512] * 3)
+    message = one_line_error(repack(doc, data))
+    assert "needs 512.0 MiB, more than the file's whole BIN data (2.5 MiB)" in message, message
+
+
+def test_hundreds_of_mutated_assets_fail_in_one_line_without_large_allocations():
+    """240 mutations of a glossy asset (view-dependent buffers) and of one with a dynamic object: each
+    reads or raises one VitrinaError line, never anything else, in bounded time and memory."""
+    rng = np.random.default_rng(28)
+    dynamic = random_asset(1)
+    still = Deformation(BOX, np.zeros((2, 3, 3, 3, 3), np.uint8), (0.0,) * 3, (0.1,) * 3, BOX,
+                        np.ones((2, 2, 2), np.uint8))
+    dynamic.dynamic = [DynamicObject([random_level(rng, 0, 16)], [], BOX, still)]
+    outcomes, peak, slowest = {}, 0, 0.0
+    tracemalloc.start()
+    try:
+        for base in (glossy_asset(3), dynamic):
+            data = asset_bytes(base)
+            doc = json.loads(chunk_data(data)[0])
+            for kind, mutated in mutations(rng, data, doc, 120):
+                tracemalloc.reset_peak()
+                before = tracemalloc.get_traced_memory()[0]
+                start = time.perf_counter()
+                try:
+                    parse_asset(mutated, "fuzz.vitrina")
+                    result = "read"
+                except VitrinaError as exc:
+                    assert "\n" not in str(exc) and str(exc).startswith("fuzz.vitrina: "), str(exc)
+                    result = "refused"
+                slowest = max(slowest, time.perf_counter() - start)
+                peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
+                outcomes[kind, result] = outcomes.get((kind, result), 0) + 1
+    finally:
+        tracemalloc.stop()
+    assert sum(outcomes.values()) == 240
+    # as stored, every damage is caught: by the checksums, or by the layout checks before them
+    for kind in ("flip", "truncation", "total edit", "json length edit", "bin length edit", "crc length edit"):
+        assert outcomes.get((kind, "read"), 0) == 0, (kind, outcomes)
+    assert outcomes.get(("json size edit", "refused"), 0) >= 70, outcomes
+    assert peak < 4 << 20, f"a mutated file made the reader allocate {peak / 2 ** 20:.1f} MiB"
+    assert slowest < 1.0, f"{slowest:.2f} s for one file"
+
+
+def test_damaged_assets_through_the_cli_end_in_one_line(tmp_path):
+    data = asset_bytes(random_asset())
+    text, binary = chunk_data(data)
+    doc = json.loads(text)
+    doc["objects"][0]["levels"][0].update(dims=[4096] * 3, bricks=[512] * 3, voxel_size=2.0 / 4096)
+    rotten = bytearray(data)
+    rotten[28 + len(text) + 100] ^= 0x01
+    files = {"rotten": bytes(rotten), "truncated": data[:len(data) // 3], "huge": repack(doc, data),
+             "json length": data[:12] + struct.pack("<I", 2 ** 31) + data[16:]}
+    for name, content in files.items():
+        (tmp_path / f"{name}.vitrina").write_bytes(content)
+    commands = [[sys.executable, "-m", "vitrina", "view", str(tmp_path / f"{name}.vitrina"), "--no-open", "--port", "0"]
+                for name in files]
+    commands += [[sys.executable, "-m", "vitrina", "render", str(tmp_path / "rotten.vitrina"), "--orbit", "1",
+                  "--size", "8x8", "-o", str(tmp_path / "out")],
+                 [sys.executable, "-m", "vitrina", "view", "/dev/zero", "--no-open", "--port", "0"]]
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in commands]
+    expected = ["checksum mismatch", "truncated", "needs 512.0 MiB", "past the end", "checksum mismatch",
+                "not a regular file"]
+    for proc, words in zip(procs, expected):
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 1 and "Traceback" not in err, err
+        assert len(err.strip().splitlines()) == 1 and words in err, err
+    assert not (tmp_path / "out").exists()

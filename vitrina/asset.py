@@ -3,20 +3,24 @@
     header   "VTRN" | uint32 version | uint32 total length                     (12 bytes, little endian)
     chunk 0  uint32 length | "JSON" | UTF-8 JSON, space-padded                 (BIN data starts 16-aligned)
     chunk 1  uint32 length | "BIN\\0" | buffer views, each 16-aligned, zero-padded
+    chunk 2  uint32 8 | "CRC\\0" | uint32 CRC-32 of chunk 0's data | of chunk 1's  (version 2; none in 1)
 
 A static object is a list of LOD levels; each level is a sparse brick grid: an ``int32`` indirection
 grid over the level's bricks (-1: empty brick) and a pool of bricks, colour packed 5-6-5 (or any
 ``rgb_bits``) into ``uint16`` with per-channel min/max, density in ``uint8`` after a gamma curve,
 and optionally view-dependent colour (nine ``uint8`` coefficients per voxel).
-The reader trusts nothing: magic, version, every length, offset, type and range is checked before
-an array is touched, and any failure is one :class:`~vitrina.errors.VitrinaError` line.
+The reader trusts nothing: magic, version, checksums, every length, offset, type and range is checked
+before an array is touched (arrays are views into the file's bytes, each length-checked first, so no
+declared size can make it allocate), and any failure is one :class:`~vitrina.errors.VitrinaError` line.
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+import stat
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,9 +29,12 @@ import numpy as np
 from vitrina.errors import VitrinaError
 
 MAGIC = b"VTRN"
-VERSION = 1
+VERSION = 2  # what the writer writes
+READABLE_VERSIONS = (1, 2)  # version 1: the same layout without the CRC chunk
 CHUNK_JSON = b"JSON"
 CHUNK_BIN = b"BIN\x00"
+CHUNK_CRC = b"CRC\x00"
+MAX_FILE_BYTES = 2 ** 32  # the header's uint32 total length
 ALIGN = 16  # every buffer view and the BIN data start on 16 bytes: typed-array views need no copy
 MAX_DIM = 4096  # voxels per axis of one level; bounds the work of a ray (and of a corrupt file)
 MAX_LEVELS = 8
@@ -35,6 +42,8 @@ VIEW_COEFFICIENTS = 9  # view-dependent colour: a 3-vector per colour channel
 MAX_VIEW = 1e3  # |coefficient| bound (logit units per unit of direction)
 _HEADER = struct.Struct("<4sII")
 _CHUNK = struct.Struct("<I4s")
+_CRCS = struct.Struct("<II")  # the CRC chunk's data: CRC-32 of the JSON data, of the BIN data
+DENSE_BYTES_PER_VOXEL = 16  # a dense decode holds float32 density and float32 RGB per voxel (export's volume)
 IDENTITY = tuple(float(v) for v in np.eye(4).ravel())
 
 
@@ -142,6 +151,15 @@ class Asset:
     skipped_objects: list[str] = field(default_factory=list)  # objects of kinds this reader does not know
     dynamic: list[DynamicObject] = field(default_factory=list)
 
+    def dense_bytes(self, level: int = 0, bytes_per_voxel: int = DENSE_BYTES_PER_VOXEL) -> int:
+        """Bytes a dense decode of static LOD ``level`` needs (every voxel of its dims, stored or not):
+        what a caller checks against a memory limit before decoding. A sparse file can declare far more
+        than it stores."""
+        levels = self.static.levels
+        if not 0 <= level < len(levels):
+            raise VitrinaError(f"level {level}: this asset has levels 0 to {len(levels) - 1}")
+        return math.prod(levels[level].dims) * bytes_per_voxel
+
 
 # ---- writing --------------------------------------------------------------------------------------------
 
@@ -213,12 +231,13 @@ def asset_bytes(asset: Asset) -> bytes:
     text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * ((-(_HEADER.size + 2 * _CHUNK.size + len(text))) % ALIGN)
     binary = b"".join(blob + b"\x00" * _pad(len(blob)) for blob in blobs)
-    total = _HEADER.size + 2 * _CHUNK.size + len(text) + len(binary)
-    if total >= 2 ** 32:
+    total = _HEADER.size + 3 * _CHUNK.size + len(text) + len(binary) + _CRCS.size
+    if total >= MAX_FILE_BYTES:
         raise VitrinaError(f"the asset would be {total / 2 ** 30:.1f} GiB; the format holds 4 GiB at most: "
                            "bake at a lower resolution or prune more")
     return b"".join([_HEADER.pack(MAGIC, VERSION, total), _CHUNK.pack(len(text), CHUNK_JSON), text,
-                     _CHUNK.pack(len(binary), CHUNK_BIN), binary])
+                     _CHUNK.pack(len(binary), CHUNK_BIN), binary,
+                     _CHUNK.pack(_CRCS.size, CHUNK_CRC), _CRCS.pack(zlib.crc32(text), zlib.crc32(binary))])
 
 
 def write_asset(path: Path, asset: Asset) -> Path:
@@ -288,10 +307,19 @@ def _ints(value, n: int, where: str, lo: int, hi: int) -> tuple[int, ...]:
     return tuple(_int(v, f"{where}[{i}]", lo, hi) for i, v in enumerate(_list(value, n, where)))
 
 
+def _size(n: int) -> str:
+    return f"{n / 2 ** 20:.1f} MiB" if n >= 2 ** 20 else f"{n} bytes"
+
+
 def _array(binary: memoryview, views: list, index, dtype: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """A read-only view of the BIN data; its size is checked against the view, and the view against the
+    file, before the array exists."""
     i = _int(index, where, 0, len(views) - 1)
     view = views[i]
-    expected = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    expected = math.prod(shape) * np.dtype(dtype).itemsize  # Python ints: no overflow on hostile shapes
+    if expected > len(binary):
+        raise _Bad(f"{where}: its shape {list(shape)} needs {_size(expected)}, more than the file's whole BIN "
+                   f"data ({_size(len(binary))}): the file is damaged or was not written by vitrina bake")
     if view["length"] != expected:
         raise _Bad(f"{where}: view {i} holds {view['length']} bytes, its shape {list(shape)} needs {expected}")
     raw = binary[view["offset"]:view["offset"] + view["length"]]
@@ -414,44 +442,59 @@ def parse_asset(data: bytes, source: str = "asset") -> Asset:
         raise VitrinaError(f"{source}: {exc}") from None
 
 
-def _parse(data: memoryview) -> Asset:
-    if len(data) < _HEADER.size or bytes(data[:4]) != MAGIC:
-        raise _Bad("not a vitrina asset (no 'VTRN' magic at the start)")
-    _, version, total = _HEADER.unpack_from(data, 0)
-    if version != VERSION:
-        raise _Bad(f"asset format version {version}; this vitrina reads version {VERSION} only "
-                   "(re-bake the run, or update vitrina)")
-    if total != len(data):
-        raise _Bad(f"the header says {total} bytes but the file has {len(data)} (truncated or damaged)")
+def _chunks(data: memoryview, version: int) -> dict[bytes, memoryview]:
+    """The chunks' data by type, their layout checked (and from version 2 their CRC-32s)."""
+    kinds = (CHUNK_JSON, CHUNK_BIN) if version == 1 else (CHUNK_JSON, CHUNK_BIN, CHUNK_CRC)
     pos = _HEADER.size
     chunks = {}
-    for expected in (CHUNK_JSON, CHUNK_BIN):
+    for expected in kinds:
+        name = expected.rstrip(bytes(1)).decode()
         if pos + _CHUNK.size > len(data):
-            raise _Bad(f"file ends before the {expected.rstrip(bytes(1)).decode()} chunk")
+            raise _Bad(f"file ends before the {name} chunk")
         length, kind = _CHUNK.unpack_from(data, pos)
         if kind != expected:
             raise _Bad(f"chunk at byte {pos} is {kind!r}, expected {expected!r}")
         pos += _CHUNK.size
         if length > len(data) - pos:
-            raise _Bad(f"the {kind!r} chunk claims {length} bytes, past the end of the file")
-        chunks[kind] = (pos, length)
+            raise _Bad(f"the {name} chunk claims {length} bytes, past the end of the file")
+        chunks[kind] = data[pos:pos + length]
         pos += length
     if pos != len(data):
-        raise _Bad(f"{len(data) - pos} stray bytes after the BIN chunk")
-    start, length = chunks[CHUNK_BIN]
-    if start % ALIGN:
-        raise _Bad(f"the BIN chunk starts at byte {start}, not on a {ALIGN}-byte boundary")
-    binary = data[start:start + length]
-    json_start, json_length = chunks[CHUNK_JSON]
+        raise _Bad(f"{len(data) - pos} stray bytes after the {name} chunk")
+    bin_start = _HEADER.size + 2 * _CHUNK.size + len(chunks[CHUNK_JSON])
+    if bin_start % ALIGN:
+        raise _Bad(f"the BIN chunk starts at byte {bin_start}, not on a {ALIGN}-byte boundary")
+    if version > 1:
+        if len(chunks[CHUNK_CRC]) != _CRCS.size:
+            raise _Bad(f"the CRC chunk holds {len(chunks[CHUNK_CRC])} bytes, not {_CRCS.size}")
+        for name, kind, stored in zip(("JSON", "BIN"), (CHUNK_JSON, CHUNK_BIN), _CRCS.unpack(chunks[CHUNK_CRC])):
+            if zlib.crc32(chunks[kind]) != stored:
+                raise _Bad(f"{name} chunk checksum mismatch (CRC-32): the file is damaged (bit rot or a truncated "
+                           "copy); bake it again")
+    return chunks
+
+
+def _parse(data: memoryview) -> Asset:
+    if len(data) < _HEADER.size or bytes(data[:4]) != MAGIC:
+        raise _Bad("not a vitrina asset (no 'VTRN' magic at the start)")
+    _, version, total = _HEADER.unpack_from(data, 0)
+    if version not in READABLE_VERSIONS:
+        raise _Bad(f"asset format version {version}; this vitrina reads versions "
+                   f"{', '.join(map(str, READABLE_VERSIONS))} (re-bake the run, or update vitrina)")
+    if total != len(data):
+        raise _Bad(f"the header says {total} bytes but the file has {len(data)} (truncated or damaged)")
+    chunks = _chunks(data, version)
+    binary = chunks[CHUNK_BIN]
+    length = len(binary)
     try:
-        doc = json.loads(bytes(data[json_start:json_start + json_length]).decode("utf-8"),
-                         parse_constant=_reject_constant)
+        doc = json.loads(bytes(chunks[CHUNK_JSON]).decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise _Bad(f"the JSON chunk is not valid UTF-8 JSON ({str(exc).splitlines()[0][:80]})") from None
     doc = _obj(doc, "JSON")
     head = _obj(_key(doc, "asset", "JSON"), "asset")
-    if head.get("format") != "vitrina" or head.get("version") != VERSION:
-        raise _Bad(f"the JSON's asset.format/version are not 'vitrina'/{VERSION}")
+    # the header's version decides the layout; the JSON's copy need only name a version this reader knows
+    if head.get("format") != "vitrina" or head.get("version") not in READABLE_VERSIONS:
+        raise _Bad(f"the JSON's asset.format/version are not 'vitrina'/{' or '.join(map(str, READABLE_VERSIONS))}")
     views = _key(doc, "views", "JSON")
     if not isinstance(views, list):
         raise _Bad("views must be a list")
@@ -498,9 +541,19 @@ def read_asset(path: Path) -> Asset:
     """Read and validate a ``.vitrina`` file; a missing, corrupt or truncated file is one VitrinaError line."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            info = os.fstat(f.fileno())
+            # checked before reading: a device or FIFO never ends, a file past the format's limit is not an asset
+            if not stat.S_ISREG(info.st_mode):
+                raise VitrinaError(f"{path} is not a regular file; give a .vitrina asset")
+            if info.st_size >= MAX_FILE_BYTES:
+                raise VitrinaError(f"{path}: {info.st_size / 2 ** 30:.1f} GiB, more than an asset can hold (4 GiB); "
+                                   "not a vitrina asset")
+            data = f.read()
     except FileNotFoundError:
         raise VitrinaError(f"no asset at {path}; bake one first (vitrina bake RUN -o {path.name})") from None
+    except IsADirectoryError:
+        raise VitrinaError(f"{path} is a folder; give a .vitrina asset") from None
     except OSError as exc:
         raise VitrinaError(f"cannot read {path}: {exc.strerror or exc}") from None
     return parse_asset(data, str(path))
