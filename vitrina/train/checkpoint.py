@@ -73,8 +73,7 @@ def load_checkpoint(run: Path, resume_hint: str) -> tuple[GridField, OccupancyGr
     ``--resume``; one line when there is none to resume from, or the pair does not belong together."""
     folder = Path(run) / "checkpoints"
     if not (folder / "field.pt").exists() or not (folder / "trainer.pt").exists():
-        raise VitrinaError(f"nothing to resume in {run}: it has no checkpoint (training stopped before its first "
-                           f"one); start again with {resume_hint}")
+        raise VitrinaError(f"nothing to resume in {run}: it has no checkpoint; start again with {resume_hint}")
     field, occupancy, extra = load_field(folder / "field.pt", sparse=True)
     try:
         trainer_state = torch.load(folder / "trainer.pt", map_location="cpu", weights_only=False)

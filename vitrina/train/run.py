@@ -105,7 +105,11 @@ def open_run(out: Path, data: Path, resume: bool, overwrite: bool, kind_flag: st
     if resume:
         if not out.is_dir():
             raise VitrinaError(f"nothing to resume: {out} does not exist")
-        return read_run_config(out)
+        saved = read_run_config(out)
+        if not all((out / "checkpoints" / name).is_file() for name in ("field.pt", "trainer.pt")):
+            raise VitrinaError(f"nothing to resume in {out}: it has no checkpoint (training stopped before its first "
+                               f"one); start again with vitrina train {saved['data']}{kind_flag} -o {out} --overwrite")
+        return saved
     check_folder(out, "run", overwrite, inputs=[data], also=f" (or continue it with vitrina train {data}{kind_flag} "
                                                               f"-o {out} --resume)")
     return None
