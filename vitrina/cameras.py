@@ -16,17 +16,32 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vitrina.errors import DatasetError
+
 # Flip between OpenCV (x right, y down, z forward) and OpenGL (x right, y up, z back) camera axes.
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def _as_array(value, n: int, dtype=np.float64) -> np.ndarray:
-    arr = np.asarray(value, dtype=dtype)
-    if arr.ndim == 0:
-        arr = np.full(n, arr, dtype=dtype)
-    if arr.shape[0] != n:
-        raise ValueError(f"expected {n} values, got shape {arr.shape}")
-    return arr
+def _as_array(value, n: int, what: str, dtype=np.float64, shape: tuple = ()) -> np.ndarray:
+    """``value`` as ``(n, *shape)`` numbers (a single number is repeated), or a :class:`DatasetError`."""
+    try:
+        with np.errstate(invalid="ignore"):
+            arr = np.asarray(value, dtype=dtype)
+        if arr.ndim == 0 and not shape:
+            arr = np.full(n, arr, dtype=dtype)
+        return arr.reshape(n, *shape)
+    except (TypeError, ValueError):
+        raise DatasetError(f"cameras: {what} must be {n or 'N'} x {' x '.join(map(str, shape)) or '1'} numbers, "
+                           f"got {_describe(value)}") from None
+
+
+def _describe(value) -> str:
+    if isinstance(value, str):
+        return repr(value[:40])
+    try:
+        return f"shape {np.shape(value)}"
+    except ValueError:
+        return "a ragged list"
 
 
 @dataclass
@@ -43,17 +58,20 @@ class Cameras:
     distortion: np.ndarray = field(default=None)  # (N, 6) [k1, k2, k3, k4, p1, p2]
 
     def __post_init__(self):
-        self.c2w = np.asarray(self.c2w, dtype=np.float64).reshape(-1, 4, 4)
-        n = self.c2w.shape[0]
-        self.fx, self.fy = _as_array(self.fx, n), _as_array(self.fy, n)
-        self.cx, self.cy = _as_array(self.cx, n), _as_array(self.cy, n)
-        self.width = _as_array(self.width, n, np.int64)
-        self.height = _as_array(self.height, n, np.int64)
+        try:
+            n = np.asarray(self.c2w, dtype=np.float64).size // 16
+        except (TypeError, ValueError):
+            n = 0
+        self.c2w = _as_array(self.c2w, n, "poses", shape=(4, 4))
+        self.fx, self.fy = _as_array(self.fx, n, "fx"), _as_array(self.fy, n, "fy")
+        self.cx, self.cy = _as_array(self.cx, n, "cx"), _as_array(self.cy, n, "cy")
+        self.width = _as_array(self.width, n, "widths", np.int64)
+        self.height = _as_array(self.height, n, "heights", np.int64)
         if self.distortion is None:
             self.distortion = np.zeros((n, 6))
-        self.distortion = np.asarray(self.distortion, dtype=np.float64).reshape(n, 6)
+        self.distortion = _as_array(self.distortion, n, "distortion", shape=(6,))
         if np.any(self.distortion[:, 3] != 0):
-            raise ValueError("fisheye distortion (k4 != 0) is not supported; undistort the images first")
+            raise DatasetError("fisheye distortion (k4 != 0) is not supported; undistort the images first")
 
     def __len__(self) -> int:
         return self.c2w.shape[0]

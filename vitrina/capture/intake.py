@@ -14,8 +14,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from vitrina.datasets.scene import read_image
 from vitrina.errors import VitrinaError
+from vitrina.images import read_image
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png"}
 VIDEO_SUFFIXES = {".mp4", ".mov", ".m4v"}
@@ -106,10 +106,10 @@ def read_photos(folder: Path, work_dir: Path, sfm_max_size: int, check_size: int
             log(f"warning: {path.name} skipped: same name as {used[path.stem]}")
             continue
         try:
-            rgb = to_rgb8(read_image(path))
+            rgb = to_rgb8(read_image(path, "photo"))
         except VitrinaError as exc:
             skipped.append({"file": path.name, "reason": f"unreadable: {exc}"})
-            log(f"warning: {path.name} skipped: cannot be read as an image")
+            log(f"warning: {path.name} skipped: {exc}")
             continue
         used[path.stem] = path.name
         work = work_dir / f"{path.stem}.png"

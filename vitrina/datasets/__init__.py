@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from vitrina.datasets.checks import check_files
 from vitrina.datasets.colmap import find_model, read_colmap
 from vitrina.datasets.dnerf_npz import find_npz, read_dnerf_npz
 from vitrina.datasets.llff import read_llff
@@ -50,13 +51,20 @@ def detect_format(path: Path) -> str:
 
 def load(path: Path, format: str | None = None, **options) -> Scene:
     """Read the dataset at ``path``; ``format`` overrides detection, ``options`` go to the reader
-    (``background=`` for RGBA formats, ``factor=`` for LLFF, ``image_dir=`` for COLMAP)."""
+    (``background=`` for RGBA formats, ``factor=`` for LLFF, ``image_dir=`` for COLMAP).
+
+    Every image, label map and depth map is checked (:func:`vitrina.datasets.checks.check_files`): a
+    missing, damaged or wrongly sized one is a :class:`DatasetError`; warnings go to ``metadata["warnings"]``."""
     fmt = format or detect_format(path)
     readers = {"nerfstudio": read_nerfstudio, "blender": read_blender, "dnerf-npz": read_dnerf_npz,
                "llff": read_llff, "neus": read_neus, "colmap": read_colmap}
     if fmt not in readers:
         raise DatasetError(f"unknown format '{fmt}'; choose one of: {', '.join(FORMATS)}")
     try:
-        return readers[fmt](Path(path), **options)
+        scene = readers[fmt](Path(path), **options)
     except TypeError as exc:
         raise DatasetError(f"{fmt} reader: {exc}") from None
+    warnings = check_files(scene)
+    if warnings:
+        scene.metadata["warnings"] = scene.metadata.get("warnings", []) + warnings
+    return scene

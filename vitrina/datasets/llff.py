@@ -7,7 +7,8 @@ import numpy as np
 
 from vitrina.cameras import Cameras
 from vitrina.datasets.points import read_colmap_points3d_bin
-from vitrina.datasets.scene import DatasetError, Scene, image_size
+from vitrina.datasets.scene import DatasetError, Scene
+from vitrina.images import image_size
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 LLFF_HOLDOUT = 8  # the standard LLFF protocol holds out every 8th image for testing
@@ -34,11 +35,18 @@ def read_llff(path: Path, factor: int | None = None) -> Scene:
         poses_bounds = np.load(root / "poses_bounds.npy")
     except FileNotFoundError:
         raise DatasetError(f"{root} has no poses_bounds.npy") from None
-    if poses_bounds.ndim != 2 or poses_bounds.shape[1] != 17:
-        raise DatasetError(f"{root}/poses_bounds.npy has shape {poses_bounds.shape}; LLFF needs (N, 17)")
+    except Exception as exc:  # numpy raises ValueError, OSError, EOFError, ... on a damaged file
+        raise DatasetError(f"cannot read {root}/poses_bounds.npy: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    if not isinstance(poses_bounds, np.ndarray) or poses_bounds.dtype.kind not in "biuf":
+        raise DatasetError(f"{root}/poses_bounds.npy does not hold numbers")
+    if poses_bounds.ndim != 2 or poses_bounds.shape[1] != 17 or len(poses_bounds) == 0:
+        raise DatasetError(f"{root}/poses_bounds.npy has shape {poses_bounds.shape}; LLFF needs (N, 17), N >= 1")
+    poses_bounds = poses_bounds.astype(np.float64)
     n = len(poses_bounds)
     poses = poses_bounds[:, :15].reshape(n, 3, 5)
     full_h, full_w, full_f = poses[0, :, 4]
+    if not (np.isfinite([full_h, full_w, full_f]).all() and min(full_h, full_w, full_f) > 0):
+        raise DatasetError(f"{root}/poses_bounds.npy: height, width, focal {[full_h, full_w, full_f]} must be positive numbers")
 
     folders = {1: root / "images"} | {int(p.name.split("_")[1]): p for p in root.glob("images_*")
                                        if p.is_dir() and p.name.split("_")[1].isdigit()}

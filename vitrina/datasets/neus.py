@@ -7,7 +7,8 @@ import numpy as np
 import scipy.linalg
 
 from vitrina.cameras import CV_TO_GL, Cameras
-from vitrina.datasets.scene import DatasetError, Scene, image_size
+from vitrina.datasets.scene import DatasetError, Scene
+from vitrina.images import image_size
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 
@@ -27,6 +28,13 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return K, c2w
 
 
+def _matrix(cams: dict, key: str, root: Path) -> np.ndarray:
+    value = cams[key]
+    if value.dtype.kind not in "biuf" or value.shape != (4, 4):
+        raise DatasetError(f"{root}/cameras_sphere.npz: {key} is {value.dtype} {value.shape}; expected 4x4 numbers")
+    return value if value.dtype.kind == "f" else value.astype(np.float64)
+
+
 def read_neus(path: Path) -> Scene:
     """Cameras are ``world_mat_i @ scale_mat_i`` (the object inside the unit sphere).
 
@@ -35,21 +43,30 @@ def read_neus(path: Path) -> Scene:
     """
     root = Path(path)
     try:
-        cams = np.load(root / "cameras_sphere.npz")
+        cams = dict(np.load(root / "cameras_sphere.npz"))
     except FileNotFoundError:
         raise DatasetError(f"{root} has no cameras_sphere.npz") from None
+    except Exception as exc:  # zipfile, zlib and numpy raise their own types on a damaged file
+        raise DatasetError(f"cannot read {root}/cameras_sphere.npz: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     image_dir = root / "image" if (root / "image").is_dir() else root / "images"
     if not image_dir.is_dir():
         raise DatasetError(f"{root} has no image/ folder")
     image_paths = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     n = len(image_paths)
-    if any(f"world_mat_{i}" not in cams.files for i in range(n)):
+    if n == 0:
+        raise DatasetError(f"{image_dir} has no PNG or JPEG images")
+    if any(f"world_mat_{i}" not in cams for i in range(n)):
         raise DatasetError(f"{root}/cameras_sphere.npz lacks world_mat_i for some of the {n} images")
     w, h = image_size(image_paths[0])
     c2w, fx, fy, cx, cy = np.zeros((n, 4, 4)), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     for i in range(n):
-        scale_mat = cams[f"scale_mat_{i}"] if f"scale_mat_{i}" in cams.files else np.eye(4)
-        K, pose_cv = decompose_projection((cams[f"world_mat_{i}"] @ scale_mat)[:3, :4])
+        world_mat = _matrix(cams, f"world_mat_{i}", root)
+        scale_mat = _matrix(cams, f"scale_mat_{i}", root) if f"scale_mat_{i}" in cams else np.eye(4)
+        projection = (world_mat @ scale_mat)[:3, :4]
+        if not np.isfinite(projection).all() or abs(np.linalg.det(projection[:, :3])) < 1e-12:
+            raise DatasetError(f"{root}/cameras_sphere.npz: world_mat_{i} @ scale_mat_{i} is not a finite, "
+                               f"invertible projection (frame {i}, {image_paths[i].name})")
+        K, pose_cv = decompose_projection(projection)
         c2w[i] = pose_cv @ CV_TO_GL
         fx[i], fy[i], cx[i], cy[i] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     # The principal point sits near the image centre, so 2*cx estimates the calibrated width.

@@ -5,18 +5,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageOps
+from PIL import Image
 
 from vitrina.cameras import Cameras
-from vitrina.errors import VitrinaError
+from vitrina.datasets.checks import check_cameras
+from vitrina.errors import DatasetError
+from vitrina.images import read_image, read_raw
 
 # Semantic label values of vitrina's own masks (DESIGN.md, Formats).
 BACKGROUND, STAND, PRODUCT = 0, 1, 2
 SEMANTIC_CLASSES = {BACKGROUND: "background", STAND: "stand", PRODUCT: "product"}
-
-
-class DatasetError(VitrinaError, ValueError):
-    """A dataset is missing, malformed or inconsistent. The message is one actionable line."""
 
 
 @dataclass
@@ -75,12 +73,17 @@ class Scene:
         if not self.splits:
             self.splits = {"train": np.arange(n)}
         self.splits = {k: np.asarray(v, dtype=np.int64) for k, v in self.splits.items()}
-        self.background = np.asarray(self.background, dtype=np.float32)
+        self.background = _numbers(self.background, (3,), "the background colour", np.float32)
         if self.mask_classes is None:
             self.mask_classes = dict(SEMANTIC_CLASSES)
+        check_cameras(self.cameras, self.frame_names())
+        if self.points is not None:
+            self.points = _numbers(self.points, (-1, 3), "the sparse points")
         if self.scene_box is None:
             self.scene_box = estimate_scene_box(self.cameras, self.points)
-        self.scene_box = np.asarray(self.scene_box, dtype=np.float64).reshape(2, 3)
+        self.scene_box = _numbers(self.scene_box, (2, 3), "the scene box")
+        if not (self.scene_box[1] > self.scene_box[0]).all():
+            raise DatasetError(f"the scene box {self.scene_box.tolist()} is empty: its max corner must exceed its min corner")
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -117,7 +120,7 @@ class Scene:
             return np.asarray(self.masks[i], dtype=np.uint8)
         if self.mask_paths is None or self.mask_paths[i] is None:
             return None
-        raw = np.asarray(Image.open(self.mask_paths[i]))
+        raw = read_raw(self.mask_paths[i], "label map")
         if raw.ndim == 3:
             raw = raw[..., 0]
         if self.mask_encoding == "binary":
@@ -130,7 +133,7 @@ class Scene:
             return np.asarray(self.depths[i], dtype=np.float32)
         if self.depth_paths is None or self.depth_paths[i] is None:
             return None
-        raw = np.asarray(Image.open(self.depth_paths[i]))
+        raw = read_raw(self.depth_paths[i], "depth map")
         if self.depth_encoding == "blender8":
             from vitrina.datasets.transforms import decode_blender_depth
 
@@ -212,33 +215,17 @@ class Scene:
         return names
 
 
-def read_image(path: Path) -> np.ndarray:
-    """An image file as float32 ``(H, W, 3|4)`` in [0, 1]; EXIF orientation applied, 16-bit kept."""
+def _numbers(value, shape: tuple, what: str, dtype=np.float64) -> np.ndarray:
+    """``value`` as finite numbers of ``shape`` (-1: any length), or a :class:`DatasetError` naming ``what``."""
     try:
-        with Image.open(path) as im:
-            im = ImageOps.exif_transpose(im)
-            if im.mode in ("I;16", "I;16B", "I"):
-                return (np.asarray(im, dtype=np.float32) / 65535.0)[..., None].repeat(3, -1)
-            if im.mode not in ("RGB", "RGBA"):
-                im = im.convert("RGBA" if "A" in im.mode or "transparency" in im.info else "RGB")
-            return np.asarray(im, dtype=np.float32) / 255.0
-    except FileNotFoundError:
-        raise DatasetError(f"image not found: {path}") from None
-    except OSError as exc:
-        raise DatasetError(f"cannot read image {path}: {exc}") from None
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file without decoding its pixels (EXIF rotation applied)."""
-    try:
-        with Image.open(path) as im:
-            w, h = im.size
-            orientation = im.getexif().get(0x0112, 1)
-    except FileNotFoundError:
-        raise DatasetError(f"image not found: {path}") from None
-    except OSError as exc:
-        raise DatasetError(f"cannot read image {path}: {exc}") from None
-    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
+        array = np.asarray(value, dtype=dtype)
+        array = array.reshape(shape)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{what} must be {' x '.join('N' if n < 0 else str(n) for n in shape)} numbers, "
+                           f"not {str(value)[:60]}") from None
+    if not np.isfinite(array).all():
+        raise DatasetError(f"{what} has NaN or Inf values")
+    return array
 
 
 def estimate_scene_box(cameras: Cameras, points: np.ndarray | None = None) -> np.ndarray:

@@ -11,6 +11,7 @@ scale, label names, background).
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -20,7 +21,8 @@ import numpy as np
 from PIL import Image
 
 from vitrina.cameras import Cameras, focal_from_fov
-from vitrina.datasets.scene import DatasetError, Scene, image_size
+from vitrina.datasets.scene import DatasetError, Scene
+from vitrina.images import image_size
 
 BLENDER_SPLITS = ("train", "val", "test")
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -31,24 +33,99 @@ BLENDER_DEPTH_RANGE = 8.0
 
 
 def read_json(path: Path) -> dict:
+    """A JSON file whose root is an object; a missing, non-UTF-8 or malformed one is a :class:`DatasetError`."""
     try:
-        with open(path) as f:
-            return json.load(f)
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
     except FileNotFoundError:
         raise DatasetError(f"not found: {path}") from None
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path} is not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{path} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except RecursionError:
+        raise DatasetError(f"{path} is not usable JSON: nested too deeply") from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: the JSON root is {_json_type(data)}; expected an object with \"frames\"")
+    return data
+
+
+def _json_type(value) -> str:
+    names = {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}
+    return names.get(type(value), "a number")
+
+
+def _shown(value) -> str:
+    text = json.dumps(value) if not isinstance(value, float) else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _number(value, what: str) -> float:
+    """A JSON number as float; anything else (a string, null, a list, true) is a :class:`DatasetError`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DatasetError(f"{what} is {_shown(value)}, not a finite number")
+    return float(value)
+
+
+def _count(value, what: str) -> int:
+    number = _number(value, what)
+    if not number.is_integer() or number <= 0:
+        raise DatasetError(f"{what} is {_shown(value)}, not a positive whole number of pixels")
+    return int(number)
+
+
+def _text(value, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise DatasetError(f"{what} is {_shown(value)}, not a file path")
+    return value
+
+
+def _object(value, what: str) -> dict:
+    if not isinstance(value, dict):
+        raise DatasetError(f"{what} is {_json_type(value)}; expected an object")
+    return value
+
+
+def _frames(meta: dict, json_path: Path) -> list[dict]:
+    """The ``frames`` list of a transforms file, each an object with a ``file_path``."""
+    frames = meta.get("frames")
+    if frames is None or frames == []:
+        return []
+    if not isinstance(frames, list):
+        raise DatasetError(f"{json_path}: \"frames\" is {_json_type(frames)}; expected a list of frames")
+    for k, frame in enumerate(frames):
+        _object(frame, f"{json_path}: frame {k}")
+        if "file_path" not in frame:
+            raise DatasetError(f"{json_path}: frame {k} has no file_path")
+        _text(frame["file_path"], f"{json_path}: frame {k}'s file_path")
+    return frames
+
+
+def _transform_matrix(frame: dict, where: str) -> np.ndarray:
+    if "transform_matrix" not in frame:
+        raise DatasetError(f"{where} has no transform_matrix")
+    value = frame["transform_matrix"]
+    rows = value if isinstance(value, list) and all(isinstance(r, list) for r in value) else None
+    if rows is None or len(rows) != 4 or any(len(r) != 4 for r in rows):
+        shape = f"{len(rows)}x{'/'.join(sorted({str(len(r)) for r in rows}))}" if rows else _json_type(value)
+        raise DatasetError(f"{where}: transform_matrix must be 4 rows of 4 numbers, not {shape}")
+    return np.array([[_number(v, f"{where}: a transform_matrix entry") for v in r] for r in rows])
 
 
 def resolve_file(base: Path, rel: str) -> Path:
     """``base / rel``; a path stored without suffix (Blender: ``./train/r_0``) gets its image suffix."""
-    path = (base / rel).resolve() if not os.path.isabs(rel) else Path(rel)
-    if path.exists() or path.suffix.lower() in (".png", ".jpg", ".jpeg", ".npy", ".exr"):
-        return path
-    for suffix in IMAGE_SUFFIXES:
-        candidate = path.with_name(path.name + suffix)
-        if candidate.exists():
-            return candidate
+    try:
+        path = (base / rel).resolve() if not os.path.isabs(rel) else Path(rel)
+        if path.exists() or path.suffix.lower() in (".png", ".jpg", ".jpeg", ".npy", ".exr"):
+            return path
+        for suffix in IMAGE_SUFFIXES:
+            candidate = path.with_name(path.name + suffix)
+            if candidate.exists():
+                return candidate
+    except (OSError, ValueError) as exc:  # a NUL byte, a name too long for the file system
+        raise DatasetError(f"{base}: {_shown(rel)} is not a usable file path ({exc})") from None
     return path
 
 
@@ -61,42 +138,52 @@ def _frame_cameras(meta: dict, frames: list[dict], image_paths: list[Path], wher
     dist = np.zeros((n, 6))
     for k, frame in enumerate(frames):
         get = lambda key, default=None: frame.get(key, meta.get(key, default))  # noqa: E731
-        try:
-            c2w[k] = np.asarray(frame["transform_matrix"], dtype=np.float64).reshape(4, 4)
-        except (KeyError, ValueError):
-            raise DatasetError(f"{where}: frame {k} has no valid 4x4 transform_matrix") from None
+        label = f"{where}: frame {k} ({frame['file_path']})"
+        c2w[k] = _transform_matrix(frame, label)
         if get("w") is not None and get("h") is not None:
-            w[k], h[k] = int(get("w")), int(get("h"))
+            w[k], h[k] = _count(get("w"), f"{label}: w"), _count(get("h"), f"{label}: h")
         else:
             w[k], h[k] = image_size(image_paths[k])
         if get("fl_x") is not None:
-            fx[k] = float(get("fl_x"))
-            fy[k] = float(get("fl_y", fx[k]))
+            fx[k] = _number(get("fl_x"), f"{label}: fl_x")
+            fy[k] = _number(get("fl_y", fx[k]), f"{label}: fl_y")
         elif get("camera_angle_x") is not None:
-            fx[k] = focal_from_fov(float(get("camera_angle_x")), w[k])
-            fy[k] = focal_from_fov(float(get("camera_angle_y")), h[k]) if get("camera_angle_y") else fx[k]
+            fx[k] = focal_from_fov(_number(get("camera_angle_x"), f"{label}: camera_angle_x"), w[k])
+            fy[k] = (focal_from_fov(_number(get("camera_angle_y"), f"{label}: camera_angle_y"), h[k])
+                     if get("camera_angle_y") else fx[k])
         else:
             raise DatasetError(f"{where}: frame {k} has no focal length (fl_x or camera_angle_x)")
-        cx[k] = float(get("cx", w[k] / 2.0))
-        cy[k] = float(get("cy", h[k] / 2.0))
-        dist[k] = [float(get(key, 0.0)) for key in DISTORTION_KEYS]
+        cx[k] = _number(get("cx", w[k] / 2.0), f"{label}: cx")
+        cy[k] = _number(get("cy", h[k] / 2.0), f"{label}: cy")
+        dist[k] = [_number(get(key, 0.0), f"{label}: {key}") for key in DISTORTION_KEYS]
         model = get("camera_model", "OPENCV")
         if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
-            raise DatasetError(f"{where}: camera_model {model} is not supported (use OPENCV or PINHOLE)")
+            raise DatasetError(f"{where}: camera_model {_shown(model)} is not supported (use OPENCV or PINHOLE)")
     return Cameras(c2w, fx, fy, cx, cy, w, h, dist)
 
 
-def _optional_paths(frames: list[dict], key: str, base: Path) -> list[Path | None] | None:
-    paths = [resolve_file(base, f[key]) if f.get(key) else None for f in frames]
+def _optional_paths(frames: list[dict], key: str, base: Path, where: Path) -> list[Path | None] | None:
+    paths = [resolve_file(base, _text(f[key], f"{where}: frame {k}'s {key}")) if f.get(key) is not None else None
+             for k, f in enumerate(frames)]
     return paths if any(p is not None for p in paths) else None
 
 
-def _times(frames: list[dict]) -> np.ndarray | None:
+def _times(frames: list[dict], where: Path) -> np.ndarray | None:
     if not any("time" in f for f in frames):
         return None
     if not all("time" in f for f in frames):
-        raise DatasetError("some frames have a 'time' and others do not; give every frame a time")
-    return np.array([float(f["time"]) for f in frames])
+        raise DatasetError(f"{where}: some frames have a 'time' and others do not; give every frame a time")
+    return np.array([_number(f["time"], f"{where}: frame {k}'s time") for k, f in enumerate(frames)])
+
+
+def _semantic_classes(value, where: str) -> dict[int, str]:
+    """``{"0": "background", ...}`` -> ``{0: "background", ...}``."""
+    classes = {}
+    for key, name in _object(value, where).items():
+        if not (isinstance(key, str) and key.lstrip("-").isdigit() and 0 <= int(key) <= 255 and isinstance(name, str)):
+            raise DatasetError(f"{where}: {_shown(key)}: {_shown(name)} is not a label id 0-255 and its name")
+        classes[int(key)] = name
+    return classes
 
 
 def read_nerfstudio(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
@@ -105,14 +192,10 @@ def read_nerfstudio(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
     json_path = path / "transforms.json" if path.is_dir() else path
     base = json_path.parent
     meta = read_json(json_path)
-    frames = meta.get("frames")
+    frames = _frames(meta, json_path)
     if not frames:
         raise DatasetError(f"{json_path} has no frames")
-    image_paths = []
-    for k, frame in enumerate(frames):
-        if "file_path" not in frame:
-            raise DatasetError(f"{json_path}: frame {k} has no file_path")
-        image_paths.append(resolve_file(base, frame["file_path"]))
+    image_paths = [resolve_file(base, frame["file_path"]) for frame in frames]
     cameras = _frame_cameras(meta, frames, image_paths, json_path)
 
     splits = {"train": np.arange(len(frames))}
@@ -120,25 +203,30 @@ def read_nerfstudio(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
     for split in BLENDER_SPLITS:
         listed = meta.get(f"{split}_filenames")
         if listed is not None:
+            if not isinstance(listed, list) or not all(isinstance(p, str) for p in listed):
+                raise DatasetError(f"{json_path}: {split}_filenames must be a list of file paths")
             wanted = {str(Path(p)) for p in listed}
             splits[split] = np.array([k for k, n in enumerate(names) if n in wanted], dtype=np.int64)
 
-    extra = meta.get("vitrina", {})
+    extra = _object(meta.get("vitrina", {}), f"{json_path}: \"vitrina\"")
     points = colors = None
-    if meta.get("ply_file_path"):
+    if meta.get("ply_file_path") is not None:
         from vitrina.datasets.points import read_ply
 
-        points, colors = read_ply(base / meta["ply_file_path"])
+        points, colors = read_ply(base / _text(meta["ply_file_path"], f"{json_path}: ply_file_path"))
+    depth_scale = _number(extra.get("depth_scale", meta.get("integer_depth_scale", 1e-3)), f"{json_path}: depth scale")
+    if depth_scale <= 0:
+        raise DatasetError(f"{json_path}: depth scale {depth_scale:g} is not positive")
     fmt = "vitrina" if extra else ("instant-ngp" if "aabb_scale" in meta or "camera_angle_x" in meta
                                    else "nerfstudio")
     return Scene(
         cameras=cameras,
         image_paths=image_paths,
-        mask_paths=_optional_paths(frames, "semantic_path", base),
-        mask_classes={int(k): v for k, v in extra.get("semantic_classes", {}).items()} or None,
-        depth_paths=_optional_paths(frames, "depth_file_path", base),
-        depth_scale=float(extra.get("depth_scale", meta.get("integer_depth_scale", 1e-3))),
-        times=_times(frames),
+        mask_paths=_optional_paths(frames, "semantic_path", base, json_path),
+        mask_classes=_semantic_classes(extra.get("semantic_classes", {}), f"{json_path}: semantic_classes") or None,
+        depth_paths=_optional_paths(frames, "depth_file_path", base, json_path),
+        depth_scale=depth_scale,
+        times=_times(frames, json_path),
         points=points,
         point_colors=colors,
         splits=splits,
@@ -147,7 +235,7 @@ def read_nerfstudio(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
         format=fmt,
         root=base,
         metadata={k: meta[k] for k in ("applied_transform", "aabb_scale", "scale", "offset") if k in meta}
-        | extra.get("metadata", {}),
+        | _object(extra.get("metadata", {}), f"{json_path}: vitrina metadata"),
     )
 
 
@@ -167,7 +255,7 @@ def read_blender(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
         if not json_path.exists():
             continue
         meta = read_json(json_path)
-        frames = meta.get("frames") or []
+        frames = _frames(meta, json_path)
         paths = [resolve_file(root, f["file_path"]) for f in frames]
         if frames and not any(p.exists() for p in paths):  # e.g. a release that ships no val images
             warnings.append(f"split '{split}' skipped: none of its {len(frames)} images exist")
@@ -179,7 +267,7 @@ def read_blender(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
             depth_paths.append(depth if depth.exists() else None)
             mask = p.parent / "masks" / (p.stem + ".png")
             mask_paths.append(mask if mask.exists() else None)
-        t = _times(frames)
+        t = _times(frames, json_path)
         times.append(t if t is not None else np.full(len(frames), np.nan))
         splits[split] = np.arange(start, start + len(frames))
         start += len(frames)
@@ -188,7 +276,7 @@ def read_blender(path: Path, background=(1.0, 1.0, 1.0)) -> Scene:
     time_arr = np.concatenate(times)
     classes = None
     if (root / "class_mapping.json").exists():
-        classes = {int(k): v for k, v in read_json(root / "class_mapping.json").items()}
+        classes = _semantic_classes(read_json(root / "class_mapping.json"), f"{root / 'class_mapping.json'}")
     return Scene(
         cameras=Cameras.concat(cams),
         image_paths=image_paths,
@@ -224,16 +312,18 @@ def write_scene(scene: Scene, out_dir: Path, overwrite: bool = False) -> Path:
     Image files are copied byte for byte; in-memory images become 8-bit PNGs, masks 8-bit label PNGs,
     depth 16-bit PNGs in units of ``depth_scale`` (default millimetres). Everything is written to a
     temporary folder next to ``out_dir`` and renamed into place, so a failure leaves nothing half-done
-    and an existing folder is only replaced with ``overwrite=True``.
+    and an existing folder is only replaced with ``overwrite=True`` when it is a scene vitrina wrote
+    (:func:`vitrina.outputs.check_folder`).
     """
     from vitrina.datasets.points import write_ply
+    from vitrina.outputs import check_folder, mark
 
     out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise DatasetError(f"{out_dir} exists; choose another output or pass --overwrite")
+    check_folder(out_dir, "scene", overwrite, inputs=[scene.root])
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp", dir=out_dir.parent))
     try:
+        mark(tmp, "scene")
         cams, names = scene.cameras, scene.frame_names()
         depth_scale = scene.depth_scale if scene.depth_encoding == "mm16" else 1e-3
         frames = []

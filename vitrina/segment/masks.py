@@ -7,10 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from vitrina.datasets.scene import BACKGROUND, PRODUCT, SEMANTIC_CLASSES, STAND, Scene
 from vitrina.errors import VitrinaError
+from vitrina.images import read_raw
 
 MASK_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 STAND_NAMES = ("stand", "table", "plinth", "pedestal", "support")  # dataset class names read as the stand
@@ -28,11 +28,7 @@ def _names(paths: list[Path]) -> str:
 
 def _read_gray(path: Path) -> np.ndarray:
     """A mask file as uint8 ``(H, W)``: the alpha channel of RGBA (a cut-out), else the first."""
-    try:
-        with Image.open(path) as im:
-            raw = np.asarray(im)
-    except OSError as exc:
-        raise SegmentError(f"cannot read mask {path}: {exc}") from None
+    raw = read_raw(path, "mask")
     if raw.ndim == 3:
         raw = raw[..., 3] if raw.shape[-1] == 4 and raw[..., 3].min() < 255 else raw[..., 0]
     if raw.dtype != np.uint8:  # boolean, 16- or 32-bit: small values are labels, large ones "on"/"off"
