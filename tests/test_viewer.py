@@ -1,7 +1,7 @@
 """The web viewer in a real browser (Debian's chromium, headless, WebGL2 through SwiftShader, driven by
 Playwright) against the CPU player on a small lego asset and on a tiny analytic asset with a dynamic
 object; WebXR through Meta's emulator (iwer, Quest 3); and the server's path and binding rules, and
-`vitrina view` itself."""
+`vitrina view` itself; the server's Host check, ranges, timeouts and worker pool."""
 import base64
 import http.client
 import json
@@ -13,12 +13,16 @@ import struct
 import subprocess
 import sys
 import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, read_asset, write_asset
+from _asset_files import chunk_data, mutations, pack, reseal
+from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, asset_bytes, parse_asset, read_asset, \
+    write_asset
 from vitrina.bake import BakeConfig, bake, bake_run
 from vitrina.bake.bake import level_grid, quantize_level
 from vitrina.cli import main
@@ -27,7 +31,9 @@ from vitrina.player import PlayerScene, SparseLevel, cameras_from_json, orbit_ca
 from vitrina.player.dynamic import AnimatedScene
 from vitrina.train import TrainConfig
 from vitrina.train.run import train_run
+from vitrina.errors import VitrinaError
 from vitrina.viewer import ASSET_URL, ViewerConfig, make_server
+from vitrina.viewer.server import page_cannot_draw
 
 CHROMIUM = Path("/usr/bin/chromium")
 NPM_DIR = Path(__file__).with_name("viewer")  # package.json + package-lock.json: iwer, for the tests only
@@ -236,14 +242,11 @@ def test_orbit_and_fly_controls(browser, lego_asset):
 
 def with_object(data: bytes, obj: dict) -> bytes:
     """The asset bytes with one more entry in the JSON's objects (a kind from a later format minor)."""
-    (json_length,) = struct.unpack_from("<I", data, 12)
-    doc = json.loads(data[20:20 + json_length])
+    text, binary = chunk_data(data)
+    doc = json.loads(text)
     doc["objects"].append(obj)
     text = json.dumps(doc).encode()
-    text += b" " * (-(28 + len(text)) % 16)
-    binary = data[28 + json_length:]
-    head = struct.pack("<4sII", b"VTRN", 1, 28 + len(text) + len(binary)) + struct.pack("<I4s", len(text), b"JSON")
-    return head + text + data[20 + json_length:28 + json_length] + binary
+    return pack(text + b" " * (-(28 + len(text)) % 16), binary)
 
 
 def test_unknown_object_kinds_are_listed_not_drawn(browser, lego_asset, tmp_path):
@@ -480,3 +483,199 @@ def test_view_verb_prints_the_url_and_stops_on_ctrl_c(lego_asset, tmp_path, caps
         assert main(["view", str(lego_asset), "--no-open", "--port", str(taken.getsockname()[1])]) == 1
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 3 and "no asset at" in errors[0] and "VTRN" in errors[1] and "is in use" in errors[2]
+
+
+def _request(server, path: str = "/", host: str | None = None, headers: dict | None = None):
+    """(status, response, body) of one GET; ``host`` replaces the Host header http.client would send."""
+    conn = http.client.HTTPConnection(*server.server_address[:2], timeout=10)
+    conn.putrequest("GET", path, skip_host=host is not None, skip_accept_encoding=True)
+    for key, value in ({"Host": host} if host is not None else {}).items() | (headers or {}).items():
+        conn.putheader(key, value)
+    conn.endheaders()
+    response = conn.getresponse()
+    body = response.read()
+    conn.close()
+    return response.status, response, body
+
+
+def test_server_answers_only_requests_for_its_own_names(dynamic_asset):
+    with Served(dynamic_asset) as server:
+        port = server.server_address[1]
+        for host in (f"localhost:{port}", "localhost", f"127.0.0.1:{port}", f"[::1]:{port}", "LocalHost."):
+            assert _request(server, ASSET_URL, host)[0] == 200, host
+        # DNS rebinding: another site's name pointed at 127.0.0.1 arrives with that name
+        for host in ("evil.example", f"evil.example:{port}", f"localhost.evil.example:{port}", "127.0.0.1.nip.io",
+                     "192.168.1.5", "", "localhost:http", "[::1"):
+            status, _, body = _request(server, ASSET_URL, host)
+            assert status == 421 and b"VTRN" not in body, host
+    with Served(dynamic_asset, host="0.0.0.0") as server:  # other machines reach it by this one's address
+        assert _request(server, "/", "192.168.1.5:8000")[0] == 200
+        assert _request(server, "/", "evil.example:8000")[0] == 421
+
+
+def test_server_answers_byte_ranges(dynamic_asset):
+    data = dynamic_asset.read_bytes()
+    n = len(data)
+    with Served(dynamic_asset) as server:
+        for header, (a, b) in {"bytes=0-99": (0, 100), "bytes=100-": (100, n), "bytes=-16": (n - 16, n),
+                               f"bytes={n - 1}-{n + 50}": (n - 1, n)}.items():
+            status, response, body = _request(server, ASSET_URL, headers={"Range": header})
+            assert status == 206 and body == data[a:b], header
+            assert response.getheader("Content-Range") == f"bytes {a}-{b - 1}/{n}"
+        for header in (f"bytes={n}-", "bytes=-0"):
+            status, response, body = _request(server, ASSET_URL, headers={"Range": header})
+            assert status == 416 and body == b"" and response.getheader("Content-Range") == f"bytes */{n}", header
+        # what this server does not parse (several ranges, other units, an invalid range) gets the whole file
+        for header in ("bytes=0-1,5-6", "items=0-1", "bytes=50-10", "bytes=x-"):
+            status, response, body = _request(server, ASSET_URL, headers={"Range": header})
+            assert status == 200 and body == data and response.getheader("Accept-Ranges") == "bytes", header
+
+
+def test_server_drops_idle_clients_and_serves_others_meanwhile(dynamic_asset):
+    with Served(dynamic_asset, read_timeout=1.0) as server:
+        address = server.server_address[:2]
+        idle = socket.create_connection(address, timeout=10)  # connects, sends nothing
+        slow = socket.create_connection(address, timeout=10)
+        slow.sendall(b"GET / HTTP/1.1\r\nHost: localhost\r\n")  # never ends its headers
+        kept = http.client.HTTPConnection(*address, timeout=10)  # keep-alive after one answer
+        kept.request("GET", "/")
+        kept.getresponse().read()
+        start = time.perf_counter()
+        assert _request(server, "/")[0] == 200  # served meanwhile
+        assert idle.recv(1) == b"" and slow.recv(1) == b"" and kept.sock.recv(1) == b""  # closed by the server
+        elapsed = time.perf_counter() - start
+        for s in (idle, slow):
+            s.close()
+        kept.close()
+    assert 0.5 < elapsed < 3.0  # dropped by the timeout, not at once
+
+
+def test_server_serves_200_concurrent_requests(dynamic_asset):
+    sizes = {"/": len((Path(__file__).parents[1] / "vitrina/viewer/web/index.html").read_bytes()),
+             ASSET_URL: dynamic_asset.stat().st_size}
+    with Served(dynamic_asset) as server:
+        def get(i: int) -> tuple[int, bool]:
+            path = ASSET_URL if i % 2 else "/"
+            conn = http.client.HTTPConnection(*server.server_address[:2], timeout=30)
+            conn.request("GET", path)
+            response = conn.getresponse()
+            ok = len(response.read()) == sizes[path]
+            conn.close()
+            return response.status, ok
+
+        start = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=200) as clients:  # all 200 at once
+            results = list(clients.map(get, range(200)))
+        elapsed = time.perf_counter() - start
+        workers = sum(t.name.startswith("viewer-worker-") for t in threading.enumerate())
+    assert results.count((200, True)) == 200 and elapsed < 30.0, (results, elapsed)
+    assert workers >= server.workers  # the fixed pool (and no thread per connection beyond it)
+
+
+def undrawable_assets(dynamic_asset: Path) -> dict[str, tuple[Asset, str]]:
+    """Assets the format allows but the page cannot draw, and a word of the reason."""
+    from vitrina.asset import QuantizedLevel
+
+    cases = {}
+    shifted = read_asset(dynamic_asset)
+    shifted.static.transform = tuple(np.array([[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]).ravel())
+    cases["static transform"] = shifted, "world space only"
+    box = ((-1.0,) * 3, (1.0,) * 3)
+    mixed = Asset(box, (1.0,) * 3, StaticObject([analytic_level(_stand, box, 32, 0),
+                                                 analytic_level(_stand, box, 32, 1, brick=4)], [(2.9, 3.5)]))
+    cases["brick sizes"] = mixed, "same brick size"
+    # a tall thin level of 1-voxel bricks: its indirection grid stacks 2049 deep
+    column = QuantizedLevel(1.0, (0.0, 0.0, 0.0), (1, 1, 2049), 1, np.zeros((1, 1, 2049), np.int32),
+                            np.zeros((1, 1, 1, 1), np.uint16), np.full((1, 1, 1, 1), 9, np.uint8))
+    cases["tall"] = Asset(((0.0,) * 3, (1.0, 1.0, 2049.0)), (1.0,) * 3, StaticObject([column], [])), "2049 texture"
+    long_clip = read_asset(dynamic_asset)
+    d = long_clip.dynamic[0].deformation
+    d.displacement = np.zeros((64, 33, 2, 2, 3), np.uint8)  # 64 keyframes of 33 slices: 2112 deep
+    d.gain = None
+    cases["keyframes"] = long_clip, "displacement grids"
+    mirrored = read_asset(dynamic_asset)
+    mirrored.dynamic[0].transform = tuple(np.diag([-1.0, 1.0, 1.0, 1.0]).ravel())
+    cases["mirrored"] = mirrored, "similarity"
+    return cases
+
+
+def test_server_refuses_at_start_an_asset_the_page_cannot_draw(dynamic_asset, tmp_path, capsys):
+    for name, (asset, words) in undrawable_assets(dynamic_asset).items():
+        path = write_asset(tmp_path / f"{name}.vitrina", asset)
+        read_asset(path)  # a valid file
+        with pytest.raises(VitrinaError, match=f"the viewer cannot draw this asset: .*{words}"):
+            make_server(path, ViewerConfig(port=0, open_browser=False))
+        assert main(["view", str(path), "--no-open", "--port", "0"]) == 1
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 5 and all("cannot draw" in e for e in errors)
+
+
+def test_page_reader_agrees_with_the_servers_checks(browser, dynamic_asset):
+    """The page's parseAsset and the server's start-up checks (parse_asset + page_cannot_draw) accept and
+    refuse the same files: a version 1 file, 90 mutations, and the undrawable assets above."""
+    data = dynamic_asset.read_bytes()
+    text, binary = chunk_data(data)
+    files = [pack(text, binary, version=1), data]
+    files += [m for _, m in mutations(np.random.default_rng(5), data, json.loads(text), 90)]
+    files += [asset_bytes(asset) for asset, _ in undrawable_assets(dynamic_asset).values()]
+    rotten = bytearray(data)
+    rotten[len(data) // 2] ^= 0x08
+    files.append(bytes(rotten))
+
+    def python_verdict(content: bytes) -> str | None:
+        try:
+            problem = page_cannot_draw(parse_asset(content, "x"))
+        except VitrinaError as exc:
+            return str(exc)
+        return problem
+
+    with Served(dynamic_asset) as server:
+        page, errors = open_page(browser, server.url)
+        verdicts = page.evaluate("""async (files) => {
+            const { parseAsset, AssetError, crc32 } = await import('./asset.js');
+            const verdicts = files.map((b64) => {
+                const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+                try { parseAsset(bytes.buffer); return null; }
+                catch (e) { return [e instanceof AssetError, e.message]; }
+            });
+            return { verdicts, crc: crc32(new TextEncoder().encode('123456789')) };
+        }""", [base64.b64encode(f).decode() for f in files])
+        page.close()
+    assert verdicts["crc"] == 0xCBF43926  # the CRC-32 check value: the page's table is zlib's
+    for i, (content, js) in enumerate(zip(files, verdicts["verdicts"])):
+        py = python_verdict(content)
+        assert (js is None) == (py is None), (i, js, py)
+        if js is not None:
+            assert js[0] and "\n" not in js[1], js  # an AssetError line: the page shows it as the reason
+            assert ("checksum mismatch" in js[1]) == ("checksum mismatch" in py), (js, py)
+    assert verdicts["verdicts"][0] is None and "BIN chunk checksum mismatch" in verdicts["verdicts"][-1][1]
+    assert 10 <= verdicts["verdicts"].count(None) <= len(files) - 50  # both outcomes well represented
+
+
+def test_page_says_so_when_the_download_breaks_off(browser, dynamic_asset, tmp_path):
+    with Served(dynamic_asset) as server:
+        class BreaksOff(server.RequestHandlerClass):
+            def _copy(self, f, start, length):  # half the asset, then the connection closes
+                if self.path != ASSET_URL:
+                    return super()._copy(f, start, length)
+                super()._copy(f, start, length // 2)
+                self.close_connection = True
+
+        server.RequestHandlerClass = BreaksOff
+        page, _ = open_page(browser, server.url)
+        page.wait_for_selector("#status.error")
+        broken = page.inner_text("#status-text")
+        page.close()
+    asset = tmp_path / "scene.vitrina"
+    shutil.copy(dynamic_asset, asset)
+    with Served(asset) as server:  # valid at start, then a bit rots
+        rotten = bytearray(asset.read_bytes())
+        rotten[len(rotten) // 2] ^= 0x08
+        asset.write_bytes(bytes(rotten))
+        page, _ = open_page(browser, server.url)
+        page.wait_for_selector("#status.error")
+        damaged = page.inner_text("#status-text")
+        page.close()
+    assert broken.startswith("Cannot show this asset: the download of the asset broke off after"), broken
+    assert "reload the page" in broken
+    assert damaged.startswith("Cannot show this asset: BIN chunk checksum mismatch"), damaged

@@ -4,9 +4,10 @@
 // grids, region grid, transform, loop rate) that vitrina/player/dynamic.py animates.
 
 const MAGIC = 0x4e525456; // "VTRN" read as a little-endian uint32
-const VERSION = 1;
+const READABLE_VERSIONS = [1, 2]; // version 1: the same layout without the CRC chunk
 const CHUNK_JSON = 0x4e4f534a; // "JSON"
 const CHUNK_BIN = 0x004e4942; // "BIN\0"
+const CHUNK_CRC = 0x00435243; // "CRC\0"
 const ALIGN = 16;
 const MAX_DIM = 4096;
 export const MAX_LEVELS = 8;
@@ -15,8 +16,30 @@ export const MAX_SLOTS = 16; // static levels + the canonical levels the dynamic
 const MAX_KEYFRAMES = 256;
 const MAX_DEFORMATION_DIM = 256;
 const MAX_VIEW = 1e3; // |view-dependence coefficient| bound, as vitrina/asset.py
+// 3D texture side the viewer needs at most (that of common WebGL2 GPUs); vitrina/viewer/server.py
+// refuses at start what exceeds it, by the same rules (textureSides)
+export const MAX_TEXTURE_3D = 2048;
 
 export class AssetError extends Error {}
+
+// CRC-32 as zlib's (reflected polynomial 0xEDB88320), the checksum of the CRC chunk
+const CRC_TABLE = (() => {
+  const table = new Uint32Array(256);
+  for (let n = 0; n < 256; n++) {
+    let c = n;
+    for (let k = 0; k < 8; k++) c = c & 1 ? 0xedb88320 ^ (c >>> 1) : c >>> 1;
+    table[n] = c >>> 0;
+  }
+  return table;
+})();
+
+export function crc32(bytes) {
+  let c = 0xffffffff;
+  for (let i = 0; i < bytes.length; i++) c = CRC_TABLE[(c ^ bytes[i]) & 0xff] ^ (c >>> 8);
+  return (c ^ 0xffffffff) >>> 0;
+}
+
+const sizeText = (n) => (n >= 2 ** 20 ? `${(n / 2 ** 20).toFixed(1)} MiB` : `${n} bytes`);
 
 function check(condition, message) {
   if (!condition) throw new AssetError(message);
@@ -42,6 +65,9 @@ function ints(v, n, where, lo, hi) {
 function view(bin, views, index, Type, count, where) {
   check(Number.isInteger(index) && index >= 0 && index < views.length, `${where}: no buffer view ${index}`);
   const { offset, length } = views[index];
+  const needed = count * Type.BYTES_PER_ELEMENT;
+  check(needed <= bin.length, `${where}: its shape needs ${sizeText(needed)}, more than the file's whole BIN data ` +
+        `(${sizeText(bin.length)}): the file is damaged or was not written by vitrina bake`);
   check(length === count * Type.BYTES_PER_ELEMENT,
         `${where}: view ${index} holds ${length} bytes, its shape needs ${count * Type.BYTES_PER_ELEMENT}`);
   return new Type(bin.buffer, bin.byteOffset + offset, count);
@@ -174,31 +200,42 @@ export function parseAsset(buffer) {
   const dv = new DataView(buffer);
   check(bytes.length >= 12 && dv.getUint32(0, true) === MAGIC, "not a vitrina asset (no 'VTRN' magic at the start)");
   const version = dv.getUint32(4, true);
-  check(version === VERSION, `asset format version ${version}; this viewer reads version ${VERSION} only (re-bake the run, or update vitrina)`);
+  check(READABLE_VERSIONS.includes(version),
+        `asset format version ${version}; this viewer reads versions ${READABLE_VERSIONS.join(', ')} (re-bake the run, or update vitrina)`);
   check(dv.getUint32(8, true) === bytes.length,
         `the header says ${dv.getUint32(8, true)} bytes but the file has ${bytes.length} (truncated or damaged)`);
+  const kinds = [[CHUNK_JSON, 'JSON'], [CHUNK_BIN, 'BIN']];
+  if (version > 1) kinds.push([CHUNK_CRC, 'CRC']);
   let pos = 12;
   const chunks = [];
-  for (const [type, name] of [[CHUNK_JSON, 'JSON'], [CHUNK_BIN, 'BIN']]) {
+  for (const [type, name] of kinds) {
     check(pos + 8 <= bytes.length, `the file ends before the ${name} chunk`);
     const length = dv.getUint32(pos, true);
     check(dv.getUint32(pos + 4, true) === type, `the chunk at byte ${pos} is not ${name}`);
     pos += 8;
-    check(length <= bytes.length - pos, `the ${name} chunk runs past the end of the file`);
+    check(length <= bytes.length - pos, `the ${name} chunk claims ${length} bytes, past the end of the file`);
     chunks.push(bytes.subarray(pos, pos + length));
     pos += length;
   }
-  check(pos === bytes.length, 'stray bytes after the BIN chunk');
-  const [jsonBytes, bin] = chunks;
+  check(pos === bytes.length, `stray bytes after the ${kinds[kinds.length - 1][1]} chunk`);
+  const [jsonBytes, bin, crcs] = chunks;
   check(bin.byteOffset % ALIGN === 0, 'the BIN chunk is not 16-byte aligned');
+  if (version > 1) {
+    check(crcs.length === 8, `the CRC chunk holds ${crcs.length} bytes, not 8`);
+    [['JSON', jsonBytes], ['BIN', bin]].forEach(([name, data], i) => {
+      check(crc32(data) === dv.getUint32(crcs.byteOffset + 4 * i, true),
+            `${name} chunk checksum mismatch (CRC-32): the file is damaged (bit rot or a truncated copy); bake it again`);
+    });
+  }
   let doc;
   try {
     doc = JSON.parse(new TextDecoder('utf-8', { fatal: true }).decode(jsonBytes));
   } catch (e) {
     throw new AssetError(`the JSON chunk is not valid UTF-8 JSON (${e.message})`);
   }
-  check(doc && doc.asset && doc.asset.format === 'vitrina' && doc.asset.version === VERSION,
-        `the JSON's asset.format/version are not 'vitrina'/${VERSION}`);
+  // the header's version decides the layout; the JSON's copy need only name a version this reader knows
+  check(doc && doc.asset && doc.asset.format === 'vitrina' && READABLE_VERSIONS.includes(doc.asset.version),
+        `the JSON's asset.format/version are not 'vitrina'/${READABLE_VERSIONS.join(' or ')}`);
   check(Array.isArray(doc.views), 'views must be a list');
   const views = doc.views.map((v, i) => {
     const [offset, length] = ints([v && v.offset, v && v.length], 2, `views[${i}]`, 0, bin.length);
@@ -251,5 +288,25 @@ export function parseAsset(buffer) {
   }
   check(!(dynamicJson.length && levels.some((lv) => lv.viewCodes !== null)),
         'view-dependent colour and dynamic objects in one asset: not supported (re-bake)');
+  for (const [name, sides] of Object.entries(textureSides(levels, dynamic))) {
+    check(sides.every((n) => n <= MAX_TEXTURE_3D),
+          `the ${name} would be a ${sides.join('x')} texture; this viewer draws at most ${MAX_TEXTURE_3D} texels a side`);
+  }
   return { box, background, levels, bands, dynamic, skipped };
+}
+
+// The sides of the 3D textures renderer.js stacks grids into, by the rules it stacks them: each
+// level's grid along z (x and y: the largest), the static levels then each drawn object's levels.
+function textureSides(levels, dynamic) {
+  const stack = (grids) => [Math.max(...grids.map((g) => g[0])), Math.max(...grids.map((g) => g[1])),
+                            grids.reduce((s, g) => s + g[2], 0)];
+  const B = levels[0].brickSize;
+  const sides = {
+    'stacked indirection grid': stack([...levels, ...dynamic.flatMap((o) => o.levels)].map((lv) => lv.bricks)),
+    'stacked skip grid': stack(levels.map((lv, k) => lv.bricks.map((b) => (b * B) / Math.max(B >> k, 1)))),
+  };
+  if (dynamic.length) {
+    sides['displacement grids'] = stack(dynamic.map(({ deformation: d }) => [d.dims[2], d.dims[1], d.keyframes * d.dims[0]]));
+  }
+  return sides;
 }

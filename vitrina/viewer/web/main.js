@@ -14,6 +14,7 @@ import { VRSession, vrSupported } from './xr.js';
 const DESKTOP_FRAME_MS = 1000 / 60;
 const FOV_X_DEG = 40; // horizontal field of view of vitrina's orbit cameras (vitrina render --orbit)
 const STILL_MS = 250; // after this long without a change, draw once at full resolution
+const STALL_MS = 30000; // an asset download that brings no byte for this long has broken off
 const params = new URLSearchParams(location.search);
 const fixedScale = params.has('scale') ? Math.min(Math.max(Number(params.get('scale')), 0.05), 1) : null;
 
@@ -26,21 +27,38 @@ function showStatus(text, error = false) {
   $('status').classList.toggle('error', error);
 }
 
+// The asset's bytes, or an AssetError saying the download broke off (fewer bytes than Content-Length,
+// a dropped connection, or no byte for STALL_MS): parseAsset then checks the header's length and CRCs.
 async function fetchAsset(url) {
-  const response = await fetch(url);
-  if (!response.ok) throw new AssetError(`the server has no asset (HTTP ${response.status}); restart vitrina view`);
-  const total = Number(response.headers.get('Content-Length')) || 0;
-  const reader = response.body.getReader();
+  const abort = new AbortController();
+  let stalled = false, watchdog = null;
+  const alive = () => { clearTimeout(watchdog); watchdog = setTimeout(() => { stalled = true; abort.abort(); }, STALL_MS); };
   const chunks = [];
-  let loaded = 0;
-  for (;;) {
-    const { done, value } = await reader.read();
-    if (done) break;
-    chunks.push(value);
-    loaded += value.length;
-    $('progress').value = total ? loaded / total : 0;
-    showStatus(`loading asset: ${(loaded / 2 ** 20).toFixed(1)}${total ? ` of ${(total / 2 ** 20).toFixed(1)}` : ''} MiB`);
+  let loaded = 0, total = 0;
+  const broken = (why) => new AssetError(`the download of the asset broke off after ${loaded} of ` +
+    `${total || 'an unknown number of'} bytes (${why}): reload the page; if it recurs, restart vitrina view`);
+  try {
+    alive();
+    const response = await fetch(url, { signal: abort.signal });
+    if (!response.ok) throw new AssetError(`the server has no asset (HTTP ${response.status}); restart vitrina view`);
+    total = Number(response.headers.get('Content-Length')) || 0;
+    const reader = response.body.getReader();
+    for (;;) {
+      alive();
+      const { done, value } = await reader.read();
+      if (done) break;
+      chunks.push(value);
+      loaded += value.length;
+      $('progress').value = total ? loaded / total : 0;
+      showStatus(`loading asset: ${(loaded / 2 ** 20).toFixed(1)}${total ? ` of ${(total / 2 ** 20).toFixed(1)}` : ''} MiB`);
+    }
+  } catch (error) {
+    if (error instanceof AssetError) throw error;
+    throw broken(stalled ? `no data for ${STALL_MS / 1000} s` : error.message);
+  } finally {
+    clearTimeout(watchdog);
   }
+  if (total && loaded !== total) throw broken('the connection closed early');
   const bytes = new Uint8Array(loaded);
   let offset = 0;
   for (const c of chunks) { bytes.set(c, offset); offset += c.length; }
