@@ -16,6 +16,7 @@ from numba import njit, prange
 
 from vitrina.fields.grid import SH_RATIO, GridField
 from vitrina.render import OccupancyGrid
+from vitrina.render.fused import _corners, _rows, _weights, corner_offsets, softplus
 
 
 def halton(n: int) -> np.ndarray:
@@ -137,49 +138,42 @@ def _grid_means(field: GridField, corner: np.ndarray, shift: np.ndarray, base: n
     return out
 
 
-@njit(inline="always", fastmath=True, cache=True)
-def _grid_coord(c, base, shift, vs, lo, size, r):
-    """Low corner index and fraction along one axis of a jittered point, as fields.grid.trilinear."""
-    u = base + shift
-    u = u - 1.0 if u >= 1.0 else u
-    g = min(max((c + u * vs - lo) / size, 0.0), 1.0) * (r - 1)
-    i = min(int(g), r - 2)
-    return i, g - i
-
-
 @njit(parallel=True, fastmath=True, cache=True)
 def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize, shift_sigma, view, out):
     """Per voxel: mean over the jittered points of softplus(trilinear density + shift) and of
-    sigmoid(trilinear DC colour), exactly as GridField.query_density / query_rgb(dirs=None); with
-    ``view``, also the mean view vectors a_c: the field's logit is DC + SH_C1 / SH_C0 * (-k1 y + k2 z - k3 x)
-    (fields.grid.sh_to_rgb), so a_c = SH_C1 / SH_C0 * (-k3, -k1, k2)."""
+    sigmoid(trilinear DC colour), exactly as GridField.query_density / query_rgb(dirs=None) (the
+    training kernel's own trilinear helpers); with ``view``, also the mean view vectors a_c: the field's
+    logit is DC + SH_C1 / SH_C0 * (-k1 y + k2 z - k3 x) (fields.grid.sh_to_rgb), so a_c = SH_C1 / SH_C0 *
+    (-k3, -k1, k2)."""
     ns = base.shape[0]
+    corner_off = corner_offsets(r)
+    no_index = np.empty(0, np.int64)
     for v in prange(corner.shape[0]):
         acc_s, acc_r, acc_g, acc_b = 0.0, 0.0, 0.0, 0.0
         acc_v = np.zeros(9 if view else 0)
+        w = np.empty(8, np.float32)
+        rows = np.empty(8, np.int64)
+        point = np.empty(3)
         for s in range(ns):
-            ix, fx = _grid_coord(corner[v, 0], base[s, 0], shift[v, 0], vs, bmin[0], bsize[0], r)
-            iy, fy = _grid_coord(corner[v, 1], base[s, 1], shift[v, 1], vs, bmin[1], bsize[1], r)
-            iz, fz = _grid_coord(corner[v, 2], base[s, 2], shift[v, 2], vs, bmin[2], bsize[2], r)
+            for a in range(3):  # the jittered point: base + shift, wrapped into the voxel
+                u = base[s, a] + shift[v, a]
+                point[a] = corner[v, a] + (u - 1.0 if u >= 1.0 else u) * vs
+            low, fx, fy, fz = _corners(point[0], point[1], point[2], bmin, bsize, r)
+            _weights(fx, fy, fz, w)
+            _rows(low, corner_off, no_index, rows)
             sigma, cr, cg, cb = 0.0, 0.0, 0.0, 0.0
-            for dx in range(2):
-                wx = fx if dx else 1.0 - fx
-                for dy in range(2):
-                    wy = wx * (fy if dy else 1.0 - fy)
-                    for dz in range(2):
-                        w = wy * (fz if dz else 1.0 - fz)
-                        flat = ((ix + dx) * r + iy + dy) * r + iz + dz
-                        sigma += w * density[flat]
-                        cr += w * colour[flat, 0]
-                        cg += w * colour[flat, ncoef]
-                        cb += w * colour[flat, 2 * ncoef]
-                        if view:
-                            for ch in range(3):
-                                acc_v[3 * ch] -= w * SH_RATIO * colour[flat, 4 * ch + 3]
-                                acc_v[3 * ch + 1] -= w * SH_RATIO * colour[flat, 4 * ch + 1]
-                                acc_v[3 * ch + 2] += w * SH_RATIO * colour[flat, 4 * ch + 2]
-            x = sigma + shift_sigma
-            acc_s += x if x > 20.0 else math.log1p(math.exp(x))
+            for c in range(8):
+                flat = rows[c]
+                sigma += w[c] * density[flat]
+                cr += w[c] * colour[flat, 0]
+                cg += w[c] * colour[flat, ncoef]
+                cb += w[c] * colour[flat, 2 * ncoef]
+                if view:
+                    for ch in range(3):
+                        acc_v[3 * ch] -= w[c] * SH_RATIO * colour[flat, 4 * ch + 3]
+                        acc_v[3 * ch + 1] -= w[c] * SH_RATIO * colour[flat, 4 * ch + 1]
+                        acc_v[3 * ch + 2] += w[c] * SH_RATIO * colour[flat, 4 * ch + 2]
+            acc_s += softplus(sigma + shift_sigma)
             acc_r += 1.0 / (1.0 + math.exp(-cr))
             acc_g += 1.0 / (1.0 + math.exp(-cg))
             acc_b += 1.0 / (1.0 + math.exp(-cb))

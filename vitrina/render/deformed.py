@@ -33,7 +33,7 @@ import torch
 from numba import njit, prange
 
 from vitrina.render.fused import (N_LINEAR, _basis, _corners, _d_raw, _lookup, _occupied, _rows, _weights,
-                                  background_grad, grid_grad_buffers, sum_grid_grads)
+                                  background_grad, corner_offsets, grid_grad_buffers, softplus, sum_grid_grads)
 from vitrina.render.sampling import OccupancyGrid, ray_box
 from vitrina.render.views import image_from_rays
 
@@ -137,7 +137,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
     """Forward (``backward=False``: writes ``out[ray]`` and ``used[ray]``, the samples composited
     before the transmittance fell below ``thr``) or backward (the first ``used[ray]`` samples'
     gradients) of one ray."""
-    corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    corner_off = corner_offsets(r)
     no_index = np.empty(0, np.int32)  # the canonical grid is dense
     rows = np.empty(8, np.int64)
     w = np.empty(8, np.float32)
@@ -164,7 +164,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
         x = _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb)
         for ch in range(3):
             col[ch] = rgb[ch] * gain[ray, ch] if inside[j] else rgb[ch]
-        sigma = x if x > 20.0 else math.log1p(math.exp(x))
+        sigma = softplus(x)
         alpha = 1.0 - math.exp(-sigma * step)
         weight = trans * alpha
         trans_next = trans * (1.0 - alpha)

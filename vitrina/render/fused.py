@@ -34,6 +34,18 @@ N_OUT = 6  # and Mip-NeRF 360's distortion
 SAVED_SAMPLES = 128
 
 
+@njit(inline="always", cache=True)
+def corner_offsets(r):
+    """Flat-index offsets of a voxel's 8 corners from its low corner in an r^3 grid, dz fastest."""
+    return np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+
+
+@njit(inline="always", fastmath=True, cache=True)
+def softplus(x):
+    """Density from raw density: log(1 + e^x), linear past 20 (where the two agree in float32)."""
+    return x if x > 20.0 else math.log1p(math.exp(x))
+
+
 @njit(inline="always", fastmath=True, cache=True)
 def _corners(px, py, pz, bmin, bsize, r):
     """Flat index of the low corner and the fractional position of a world point in an r^3 grid."""
@@ -142,7 +154,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r
 
     The forward also records its first ``saved.shape[1]`` samples (corner index; fx, fy, fz, raw
     density, rgb, t) so that the backward can replay them (:func:`_replay`) instead of re-marching."""
-    corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    corner_off = corner_offsets(r)
     rows = np.empty(8, np.int64)
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
@@ -171,7 +183,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r
         _weights(fx, fy, fz, w)
         _rows(base, corner_off, index, rows)
         x = _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb)
-        sigma = x if x > 20.0 else math.log1p(math.exp(x))
+        sigma = softplus(x)
         if not backward and count < saved.shape[1]:
             saved_base[ray, count] = base
             rec = saved[ray, count]
@@ -225,7 +237,7 @@ def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, rows, ba
 def _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density, grad_colour, count, saved_base, saved):
     """The backward of one ray from the samples its forward recorded: the same arithmetic as
     :func:`_march` without the march (empty-space steps, occupancy tests, 32 gathers per sample)."""
-    corner_off = np.array([0, 1, r, r + 1, r * r, r * r + 1, r * r + r, r * r + r + 1])
+    corner_off = corner_offsets(r)
     rows = np.empty(8, np.int64)
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
@@ -241,7 +253,7 @@ def _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density, grad
         _weights(rec[0], rec[1], rec[2], w)
         _rows(base, corner_off, index, rows)
         rgb[0], rgb[1], rgb[2] = rec[4], rec[5], rec[6]
-        sigma = x if x > 20.0 else math.log1p(math.exp(x))
+        sigma = softplus(x)
         alpha = 1.0 - math.exp(-sigma * step)
         weight = trans * alpha
         trans_next = trans * (1.0 - alpha)
