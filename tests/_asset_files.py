@@ -39,8 +39,8 @@ def reseal(mutated: bytes, clean: bytes) -> bytes:
 
 
 def mutations(rng, data: bytes, doc: dict, cases: int):
-    """``cases`` (kind, bytes) mutations of the file ``data`` (whose JSON is ``doc``; its box (-1, 1)^3), a fixed mix of
-    single-byte flips (as stored, and with the checksums recomputed), truncations, length-field edits,
+    """``cases`` (kind, bytes) mutations of the file ``data`` (whose JSON is ``doc``; box (-1, 1)^3), a fixed
+    mix of single-byte flips (as stored, and with the checksums recomputed), truncations, length-field edits,
     and JSON edits that declare huge dims, brick counts, views and deformation grids."""
     text, binary = chunk_data(data)
     length_fields = {"total": 8, "json length": 12, "bin length": 20 + len(text),

@@ -1,6 +1,7 @@
 """The .vitrina format: exact byte round trip, layout rules, checksums, and a reader that refuses damaged
 files with one line (fuzzers feed it hundreds of mutated files: no crash, no hang, no large allocation)."""
 import json
+import os
 import struct
 import subprocess
 import sys
@@ -124,8 +125,12 @@ def test_reader_refuses_bad_magic_version_and_truncation(tmp_path):
     assert "magic" in one_line_error(b"")
     with pytest.raises(VitrinaError, match="no asset at"):
         read_asset(tmp_path / "missing.vitrina")
-    for not_a_file in (tmp_path, Path("/dev/zero")):  # a device never ends: refused before it is read
-        with pytest.raises(VitrinaError, match="folder|not a regular file"):
+    fifo = tmp_path / "fifo.vitrina"
+    os.mkfifo(fifo)
+    # refused before opening: a FIFO's open blocks, a device never ends
+    for not_a_file, words in ((tmp_path, "is a folder"), (Path("/dev/zero"), "not a regular file"),
+                              (fifo, "not a regular file")):
+        with pytest.raises(VitrinaError, match=words):
             read_asset(not_a_file)
 
 

@@ -312,8 +312,9 @@ def _size(n: int) -> str:
 
 
 def _array(binary: memoryview, views: list, index, dtype: str, shape: tuple[int, ...], where: str) -> np.ndarray:
-    """A read-only view of the BIN data; its size is checked against the view, and the view against the
-    file, before the array exists."""
+    """A read-only view into the BIN data. The shape's byte count (exact integers) is checked against the
+    whole BIN data, then against the view (whose bounds were checked when the views were read), before
+    the array exists."""
     i = _int(index, where, 0, len(views) - 1)
     view = views[i]
     expected = math.prod(shape) * np.dtype(dtype).itemsize  # Python ints: no overflow on hostile shapes
@@ -541,19 +542,18 @@ def read_asset(path: Path) -> Asset:
     """Read and validate a ``.vitrina`` file; a missing, corrupt or truncated file is one VitrinaError line."""
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            info = os.fstat(f.fileno())
-            # checked before reading: a device or FIFO never ends, a file past the format's limit is not an asset
-            if not stat.S_ISREG(info.st_mode):
-                raise VitrinaError(f"{path} is not a regular file; give a .vitrina asset")
-            if info.st_size >= MAX_FILE_BYTES:
-                raise VitrinaError(f"{path}: {info.st_size / 2 ** 30:.1f} GiB, more than an asset can hold (4 GiB); "
-                                   "not a vitrina asset")
-            data = f.read()
+        info = path.stat()
+        # checked before opening: a FIFO blocks, a device never ends, a file past the format's limit is no asset
+        if stat.S_ISDIR(info.st_mode):
+            raise VitrinaError(f"{path} is a folder; give a .vitrina asset")
+        if not stat.S_ISREG(info.st_mode):
+            raise VitrinaError(f"{path} is not a regular file; give a .vitrina asset")
+        if info.st_size >= MAX_FILE_BYTES:
+            raise VitrinaError(f"{path}: {info.st_size / 2 ** 30:.1f} GiB, more than an asset can hold (4 GiB); "
+                               "not a vitrina asset")
+        data = path.read_bytes()
     except FileNotFoundError:
         raise VitrinaError(f"no asset at {path}; bake one first (vitrina bake RUN -o {path.name})") from None
-    except IsADirectoryError:
-        raise VitrinaError(f"{path} is a folder; give a .vitrina asset") from None
     except OSError as exc:
         raise VitrinaError(f"cannot read {path}: {exc.strerror or exc}") from None
     return parse_asset(data, str(path))

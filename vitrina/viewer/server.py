@@ -116,10 +116,11 @@ def page_cannot_draw(asset: Asset) -> str | None:
     for obj in asset.dynamic:
         a, b, c, _, d, e, f, _, g, h, i = obj.transform[:11]
         det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        where = f"dynamic object {obj.name!r}"
         if tuple(obj.transform[12:]) != (0.0, 0.0, 0.0, 1.0) or not det > 1e-12:
-            return f"dynamic object {obj.name!r}: its transform must be a similarity s*R|t with s > 0 (last row 0 0 0 1)"
+            return f"{where}: its transform must be a similarity s*R|t with s > 0 (last row 0 0 0 1)"
         if any(level.brick_size != brick for level in obj.levels):
-            return f"dynamic object {obj.name!r}: this viewer needs the static object's brick size ({brick}) at every level"
+            return f"{where}: this viewer needs the static object's brick size ({brick}) at every level"
         count = min(len(obj.levels), len(levels))  # static level k reads canonical level min(k, count - 1)
         if len(drawn) < MAX_DYNAMIC and slots + count <= MAX_SLOTS:  # the rest are listed as not drawn
             drawn.append((obj, count))
@@ -132,10 +133,9 @@ def page_cannot_draw(asset: Asset) -> str | None:
                                                [lv.bricks for obj, n in drawn for lv in obj.levels[:n]]),
              "stacked skip grid": stack([[n * brick // max(brick >> k, 1) for n in lv.bricks]
                                          for k, lv in enumerate(levels)])}
-    if drawn:
-        sides["displacement grids"] = stack([[o.deformation.displacement.shape[3], o.deformation.displacement.shape[2],
-                                              o.deformation.keyframes * o.deformation.displacement.shape[1]]
-                                             for o, _ in drawn])
+    if drawn:  # (K, DX, DY, DZ, 3) codes, laid out as [DZ, DY, K * DX]
+        shapes = [obj.deformation.displacement.shape for obj, _ in drawn]
+        sides["displacement grids"] = stack([[dz, dy, k * dx] for k, dx, dy, dz, _ in shapes])
     for name, size in sides.items():
         if max(size) > MAX_TEXTURE_3D:
             return (f"the {name} would be a {'x'.join(map(str, size))} texture; this viewer draws at most "
