@@ -68,8 +68,7 @@ function view(bin, views, index, Type, count, where) {
   const needed = count * Type.BYTES_PER_ELEMENT;
   check(needed <= bin.length, `${where}: its shape needs ${sizeText(needed)}, more than the file's whole BIN data ` +
         `(${sizeText(bin.length)}): the file is damaged or was not written by vitrina bake`);
-  check(length === count * Type.BYTES_PER_ELEMENT,
-        `${where}: view ${index} holds ${length} bytes, its shape needs ${count * Type.BYTES_PER_ELEMENT}`);
+  check(length === needed, `${where}: view ${index} holds ${length} bytes, its shape needs ${needed}`);
   return new Type(bin.buffer, bin.byteOffset + offset, count);
 }
 
