@@ -88,7 +88,7 @@ def check_files(scene) -> list[str]:
     """Open the header of every image, label map and depth map of ``scene``: a missing, unreadable or
     wrongly sized one raises a :class:`DatasetError` naming its frame. Returns warnings (lines)."""
     cams, names = scene.cameras, scene.frame_names()
-    errors, warnings = [], []
+    errors, warnings, off_centre = [], [], []
     for i in range(len(scene)):
         label = frame_label(names, i)
         expected = (int(cams.width[i]), int(cams.height[i]))
@@ -118,9 +118,12 @@ def check_files(scene) -> list[str]:
             if other != size:
                 errors.append(f"{label}: its {kind} is {other[0]}x{other[1]} but its image is {size[0]}x{size[1]}; "
                               f"{kind}s must have their image's size")
-        cx, cy = cams.cx[i], cams.cy[i]
-        if not (0 <= cx <= expected[0] and 0 <= cy <= expected[1]):
-            warnings.append(f"{label}: principal point ({cx:g}, {cy:g}) lies outside its {expected[0]}x{expected[1]} image")
+        if not (0 <= cams.cx[i] <= expected[0] and 0 <= cams.cy[i] <= expected[1]):
+            off_centre.append(i)
+    if off_centre:
+        i = off_centre[0]
+        warnings.append(f"{len(off_centre)} frame(s) have their principal point outside the image, the first "
+                        f"{frame_label(names, i)} at ({cams.cx[i]:g}, {cams.cy[i]:g}) in {cams.width[i]}x{cams.height[i]}")
     if scene.images is not None:
         images = np.asarray(scene.images)
         if images.ndim != 4 or images.shape[-1] not in (3, 4):

@@ -22,7 +22,7 @@ def find_npz(path: Path) -> Path | None:
                 with np.load(candidate) as data:
                     if all(k in data.files for k in REQUIRED_KEYS):
                         return candidate
-            except (OSError, ValueError):
+            except Exception:  # a damaged archive (zipfile, zlib, numpy raise their own types): not this one
                 continue
     return None
 

@@ -156,6 +156,11 @@ def choose_region(scene: Scene, frames, box: torch.Tensor, config: DynamicTrainC
     if kind in ("auto", "masks") and scene.has_masks:
         region = region_from_masks(scene, frames, box.numpy(), dynamic_labels(scene, config.dynamic_labels),
                                    config.region_resolution)
+        if region is not None and not bool(region.mask.occupied.any()):
+            labels = ", ".join(map(str, dynamic_labels(scene, config.dynamic_labels)))
+            raise VitrinaError(f"the dynamic region from the label maps is empty (label {labels} agrees in no part of "
+                               "the box between nearby frames): check that the label maps belong to these images, "
+                               "or give the region with --dynamic-box x0,y0,z0,x1,y1,z1")
         if region is not None:
             log(f"dynamic region from the label maps: {region.mask.fraction:.1%} of the box")
             return region

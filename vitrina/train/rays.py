@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from vitrina.datasets import Scene
+from vitrina.datasets import DatasetError, Scene
 from vitrina.render.views import camera_rays
 
 
@@ -32,6 +32,21 @@ class RayBank:
         return self.origins[idx], self.dirs[idx], self.rgb[idx]
 
 
+def check_frame_rays(label: str, origins, dirs, z_scale, rgb, image_shape, mask) -> None:
+    """One frame's rays before they join the bank: as many as its pixels, and every number finite
+    (a NaN or Inf here would reach the kernels). A :class:`DatasetError` naming the frame otherwise."""
+    if len(rgb) != len(origins):
+        raise DatasetError(f"{label}: its image is {image_shape[1]}x{image_shape[0]} but its camera has "
+                           f"{len(origins)} pixels")
+    if mask is not None and mask.size != len(origins):
+        raise DatasetError(f"{label}: its label map is {mask.shape[1]}x{mask.shape[0]} but its image is "
+                           f"{image_shape[1]}x{image_shape[0]}")
+    if not (torch.isfinite(origins).all() and torch.isfinite(dirs).all() and torch.isfinite(z_scale).all()):
+        raise DatasetError(f"{label}: its rays have NaN or Inf origins or directions; check its pose and intrinsics")
+    if not torch.isfinite(rgb).all():
+        raise DatasetError(f"{label}: its image has NaN or Inf pixel values")
+
+
 def build_ray_bank(scene: Scene, frames, class_weights: dict[int, float] | None = None) -> RayBank:
     """Rays of every pixel of ``frames``, with the images' alpha when every one of them has it. With
     ``class_weights`` (label value -> weight) and label maps in the scene, each ray gets the weight of
@@ -43,15 +58,17 @@ def build_ray_bank(scene: Scene, frames, class_weights: dict[int, float] | None 
         lut[:] = float(np.mean(list(class_weights.values())))  # unknown labels: the mean
         for label, w in class_weights.items():
             lut[label] = w
+    names = scene.frame_names()
     for i in frames:
         o, d, z = camera_rays(scene.cameras, int(i))
         rgba = scene.load_rgba(int(i))
         rgb = torch.from_numpy(np.ascontiguousarray(scene.composite(rgba).reshape(-1, 3), dtype=np.float32))
+        mask = scene.load_mask(int(i)) if use_masks else None
+        check_frame_rays(f"frame {int(i)} ({names[int(i)]})", o, d, z, rgb, rgba.shape, mask)
         parts.append((o, d, rgb, z))
         alphas.append(torch.from_numpy(np.ascontiguousarray(rgba[..., 3].reshape(-1), dtype=np.float32))
                       if rgba.shape[-1] == 4 else None)
         if use_masks:
-            mask = scene.load_mask(int(i))
             weights.append(torch.from_numpy(lut[mask.reshape(-1)]) if mask is not None
                            else torch.full((len(o),), lut[255]))
     bank = RayBank(*(torch.cat(p) for p in zip(*parts)))
