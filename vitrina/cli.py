@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("path", type=Path, help="a dataset folder or file (any format vitrina reads)")
     info.add_argument("--format", help="skip detection: nerfstudio, blender, dnerf-npz, llff, neus, colmap")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    info.add_argument("--strict", action="store_true",
+                      help="exit non-zero on warnings too (errors, which train refuses, always exit non-zero)")
 
     process = verbs.choices["process"]
     process.epilog = ("examples:\n  vitrina process photos/ -o scene/\n"
@@ -454,9 +456,15 @@ def cmd_info(args) -> int:
     from vitrina.info import info
 
     result = info(args.path, format=args.format)
+    failed = 0
+    if args.strict and result["warnings"]:
+        count = len(result["warnings"])
+        print(f"vitrina info: error: --strict: {count} warning{'s' * (count > 1)}, the first: {result['warnings'][0]}",
+              file=sys.stderr)
+        failed = 1
     if args.json:
         print(json.dumps(result, indent=2))
-        return 0
+        return failed
     from rich.console import Console
     from rich.table import Table
 
@@ -470,7 +478,7 @@ def cmd_info(args) -> int:
             value = ", ".join(f"{k}: {v}" for k, v in value.items())
         table.add_row(key, str(value))
     Console().print(table)
-    return 0
+    return failed
 
 
 def cmd_process(args) -> int:
