@@ -1,4 +1,4 @@
-"""Benchmark vitrina.capture (`vitrina process`) against the acceptance of issue 3.
+"""Benchmark vitrina.capture (`vitrina process`): pose and centre error against reference poses, timings.
 
     python bench/capture.py                 # every case
     python bench/capture.py fern speed      # some cases: fern, dtu, synth, robust, robust-keep, speed

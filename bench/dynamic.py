@@ -1,4 +1,4 @@
-"""Dynamic product benchmark (issue 8): D-NeRF scenes, ablations and the synth composition.
+"""Dynamic product benchmark: D-NeRF scenes, ablations and the synth composition.
 
     .venv/bin/python bench/dynamic.py --case deformation --budget-minutes 20   # one case -> results/dynamic/<case>.json
     .venv/bin/python bench/dynamic.py --report                                 # the table of every case run so far
@@ -174,7 +174,7 @@ def report() -> None:
     from rich.table import Table
 
     rows = {p.stem: json.loads(p.read_text()) for p in sorted((RESULTS / "dynamic").glob("*.json"))}
-    table = Table(title=f"dynamic product (issue 8) — {machine()['machine']}")
+    table = Table(title=f"dynamic product — {machine()['machine']}")
     for col in ("case", "size", "train", "steps", "s/step", "samples/ray", "PSNR", "SSIM", "dyn. SSIM", "render s/frame",
                 "Δ params", "object params", "load"):
         table.add_column(col)

@@ -1,4 +1,4 @@
-"""Benchmark vitrina.segment (automatic product / stand / background masks) against issue 5.
+"""Benchmark vitrina.segment (automatic product / stand / background masks): IoU against the datasets' own masks, timings.
 
     python bench/segment.py                  # every case
     python bench/segment.py dtu lego         # some cases: dtu, lego, synth, variants

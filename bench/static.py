@@ -1,4 +1,4 @@
-"""Static sparse-input reconstruction benchmark (issue 4): PSNR / SSIM within a wall-clock budget.
+"""Static sparse-input reconstruction benchmark: PSNR / SSIM within a wall-clock budget.
 
     .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego,dtu,fern] [--priors both]
     .venv/bin/python bench/static.py --datasets dtu --priors on --semantic-ablation --max-steps 3000 --budget-minutes 600
@@ -15,7 +15,7 @@ Colour: view-dependent (``--sh-degree 1``) for the glossy lego and DTU, where it
 for fern and synth (``PROTOCOL_SH_DEGREE``; ``--sh-degree`` sets one for all).
 Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
 poses fixed, outlier filter + Poisson surface -> dense initialisation, uniform L_app (the semantic
-weights lost on DTU, issue 5); the depth prior L_geo is off by default (see README). "off" = an empty,
+weights lost on DTU: docs/benchmarks.md); the depth prior L_geo is off by default (likewise). "off" = an empty,
 fully occupied start. Every ~``--probe-seconds`` of training, two held-out views are scored (not counted as
 training time), which gives the "time to reach the priors-off final PSNR" of the ablation.
 Prints a table and writes bench/results/static.json.
@@ -157,7 +157,7 @@ def main() -> None:
                         help="a step budget too (with a large --budget-minutes: comparisons that a loaded machine cannot skew)")
     parser.add_argument("--probe-seconds", type=float, default=30.0)
     parser.add_argument("--semantic-ablation", action="store_true",
-                        help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (issue 5's comparison)")
+                        help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (the semantic ablation)")
     parser.add_argument("--sh-degree", type=int, choices=[0, 1], default=None,
                         help="0: RGB, 1: view-dependent colour (degree-1 spherical harmonics, see README); "
                              "default: each protocol's (lego, dtu 1; fern, synth 0)")

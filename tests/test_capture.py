@@ -20,7 +20,7 @@ from vitrina.capture import (CaptureConfig, CaptureError, intake, pose_errors, p
 from vitrina.cli import main
 from vitrina.segment import class_ious
 
-FERN_ROTATION_DEG, FERN_CENTER_REL = 1.0, 0.02  # issue 3 acceptance bounds
+FERN_ROTATION_DEG, FERN_CENTER_REL = 1.0, 0.02  # the capture's acceptance bounds
 
 
 def run_cli(*args):

@@ -76,7 +76,7 @@ def test_semantic_weights_and_depth_prior_reach_the_rays(small_scene):
     depth = np.concatenate([small_scene.load_depth(i).reshape(-1) for i in trainer.train_frames])
     truth = depth / trainer.rays.z_scale.numpy()
     assert np.median(np.abs(trainer.rays.depth.numpy()[confident] - truth[confident])) < 0.01
-    assert _trainer(small_scene).rays.weight is None  # uniform by default (issue 5's measurement)
+    assert _trainer(small_scene).rays.weight is None  # uniform by default (docs/benchmarks.md, priors ablation)
 
 
 def test_loss_phases_and_learning_rate_schedule(small_scene):

@@ -8,17 +8,15 @@ Each stage writes into the output folder and records itself in ``OUT/pipeline.js
 finishes; a rerun skips finished stages (``force`` redoes them all) and resumes an interrupted
 training from its last checkpoint. The stages call the parts' own entry points
 (:func:`vitrina.capture.process`, :func:`vitrina.train.run.train_run`, :func:`vitrina.bake.bake_run`,
-:func:`vitrina.evaluate.report.build_report`); optional parts (the dynamic product clip) plug in
-when their module is present. Any failure becomes one :class:`StageError` line naming the stage;
+:func:`vitrina.evaluate.report.build_report`); the demo adds the dynamic product clip's stages. Any failure becomes one :class:`StageError` line naming the stage;
 the full trace goes to ``OUT/pipeline.log``.
 
 Output folder: ``photos/`` (demo), ``scene/``, ``run/``, ``asset.vitrina`` (the chosen preset),
 ``presets/<name>.vitrina``, ``clip/`` + ``dynamic_run/`` + ``composition/`` + ``composition.vitrina``
-(demo, when the dynamic parts exist: the scene with the turning product, baked), ``report.html``, ``report.json``, ``report/``, ``pipeline.json``, ``pipeline.log``.
+(demo: the scene with the turning product, baked), ``report.html``, ``report.json``, ``report/``, ``pipeline.json``, ``pipeline.log``.
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -79,14 +77,6 @@ def tiny_demo_config() -> DemoConfig:
                     report=ReportConfig(max_holdout=2, turntable_frames=6, turntable_size=(96, 112)))
     return DemoConfig(synth=SynthConfig(product="watch", width=240, height=180, n_views=20), run=run,
                       clip_frames=8, dynamic=False, dynamic_budget_minutes=0.2)
-
-
-def available(module: str) -> bool:
-    """Whether an optional part of vitrina is installed (parts land independently)."""
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
 
 
 @dataclass
@@ -242,8 +232,7 @@ def _presets(chain: Chain) -> dict:
 
 def _report(chain: Chain) -> dict:
     assets = {name: _preset_path(chain, name) for name in chain.config.size_presets}
-    waiting = [note for r in chain.results.values() for note in r.get("waiting", [])]
-    extra = {"waiting": waiting} if waiting else {}
+    extra = {}
     if "compose" in chain.results and "composition" in chain.results["compose"]:
         extra["composition"] = chain.results["compose"]
     stages = {name: {k: v for k, v in s.items() if k != "result"} for name, s in chain.state["stages"].items()}
@@ -294,15 +283,9 @@ def _write_photos(images: np.ndarray, folder: Path) -> None:
 
 def _dynamic_stages(config: DemoConfig) -> list[Stage]:
     """The dynamic product clip: rendered, trained with a deformation field and composed into the
-    static scene at the stand's four corner markers. Present only when those parts exist; otherwise
-    one stage that records what is waiting for them."""
-    have = available("vitrina.train.dynamic") and available("vitrina.compose")
+    static scene at the stand's four corner markers."""
     if not config.dynamic:
         return []
-    if not have:
-        return [Stage("dynamic", lambda c: {"waiting": [
-            "the dynamic product clip: its training (train --dynamic) and composition (compose) are not built yet "
-            "(issue 8)"]}, lambda c: [])]
 
     def clip(chain: Chain) -> dict:
         from vitrina.datasets import write_scene

@@ -182,7 +182,7 @@ def build_report(out: Path, scene_dir: Path, run_dir: Path, asset: Path, preset_
 
     ``preset_assets``: preset name -> its baked asset (for the size table); ``stages``: name -> status
     and seconds; ``bake``: the bake report of ``asset`` (error control, pruning); ``extra``: more
-    top-level entries (``waiting``: what later parts will add)."""
+    top-level entries (``composition``: the demo's composed product)."""
     from vitrina.datasets import load
 
     out = Path(out)
@@ -296,9 +296,6 @@ def render_html(report: dict) -> str:
     parts.append(_table(timing, ["views", "ms/frame", "samples/ray"]))
     if tt:
         parts.append(f"<h2>Turntable</h2><video src='{tt['video']}' controls loop autoplay muted></video>")
-    if report.get("waiting"):
-        parts.append("<h2>Not in this report yet</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>"
-                                                                     for w in report["waiting"]) + "</ul>")
     parts.append("<h2>Stages</h2>")
     parts.append(_table([[name, s.get("status"), _fmt(s.get("seconds"), 1)] for name, s in report["stages"].items()],
                         ["stage", "status", "seconds"]))
