@@ -160,7 +160,7 @@ PRIORS = ("init", "poisson", "depth", "semantic")
 
 
 def _prior_switches(spec: str) -> dict:
-    """``--priors`` -> TrainConfig overrides (the ablation switches of issue 4)."""
+    """``--priors`` -> TrainConfig overrides (the priors ablation's switches)."""
     chosen = set(PRIORS) if spec == "all" else set() if spec == "none" else {p.strip() for p in spec.split(",")}
     unknown = chosen - set(PRIORS)
     if unknown:
@@ -340,6 +340,7 @@ def cmd_view(args) -> int:
 
 def cmd_segment(args) -> int:
     from vitrina import datasets
+    from vitrina.outputs import check_folder
     from vitrina.segment import SegmentConfig, save, segment
     from vitrina.segment.output import check_destination
 
@@ -350,6 +351,8 @@ def cmd_segment(args) -> int:
         except ValueError:
             raise VitrinaError(f"--product-box {args.product_box}: expected six numbers x0,y0,z0,x1,y1,z1") from None
     config = SegmentConfig(product_box=box, use_dataset_masks=not args.auto)
+    if args.out is not None:  # before the dataset is read: an impossible -o fails at once
+        check_folder(args.out, "scene", args.overwrite, inputs=[args.data])
     scene = datasets.load(args.data)
     frames = datasets.select_views(scene, args.views)
     check_destination(scene, args.out, args.overwrite)
