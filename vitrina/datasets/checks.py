@@ -34,10 +34,11 @@ def pose_problem(c2w: np.ndarray) -> str | None:
     if not np.any(c2w):
         return "its pose is all zeros"
     rotation = c2w[:3, :3]
-    det = float(np.linalg.det(rotation))
+    with np.errstate(over="ignore", invalid="ignore"):  # entries near the float limit: judged as inf below
+        det = float(np.linalg.det(rotation))
+        deviation = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
     if abs(det) < 1e-6:
         return "its pose's rotation is singular (determinant 0)"
-    deviation = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
     if deviation > ROTATION_TOLERANCE:
         return (f"its pose's rotation is not orthonormal (|R^T R - I| = {deviation:.3g}, "
                 f"tolerance {ROTATION_TOLERANCE:g}): a scaled or sheared matrix, not a camera pose")

@@ -60,7 +60,8 @@ def _array(data, key: str, npz: Path, ndim: int | None) -> np.ndarray:
         raise DatasetError(f"{npz}: '{key}' holds {array.dtype} values, not numbers")
     if ndim is not None and array.ndim != ndim:
         raise DatasetError(f"{npz}: '{key}' has shape {array.shape}; expected {ndim} dimensions")
-    return array.astype(np.float32 if key == "images" else np.float64)
+    with np.errstate(over="ignore"):  # values beyond float32 become Inf, which the scene's checks refuse
+        return array.astype(np.float32 if key == "images" else np.float64)
 
 
 def read_dnerf_npz(path: Path) -> Scene:

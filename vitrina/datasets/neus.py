@@ -62,11 +62,15 @@ def read_neus(path: Path) -> Scene:
     for i in range(n):
         world_mat = _matrix(cams, f"world_mat_{i}", root)
         scale_mat = _matrix(cams, f"scale_mat_{i}", root) if f"scale_mat_{i}" in cams else np.eye(4)
-        projection = (world_mat @ scale_mat)[:3, :4]
-        if not np.isfinite(projection).all() or abs(np.linalg.det(projection[:, :3])) < 1e-12:
+        with np.errstate(all="ignore"):  # a non-finite product is refused just below
+            projection = (world_mat @ scale_mat)[:3, :4]
+        try:
+            if not np.isfinite(projection).all() or abs(np.linalg.det(projection[:, :3])) < 1e-12:
+                raise np.linalg.LinAlgError
+            K, pose_cv = decompose_projection(projection)
+        except np.linalg.LinAlgError:
             raise DatasetError(f"{root}/cameras_sphere.npz: world_mat_{i} @ scale_mat_{i} is not a finite, "
-                               f"invertible projection (frame {i}, {image_paths[i].name})")
-        K, pose_cv = decompose_projection(projection)
+                               f"invertible projection (frame {i}, {image_paths[i].name})") from None
         c2w[i] = pose_cv @ CV_TO_GL
         fx[i], fy[i], cx[i], cy[i] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     # The principal point sits near the image centre, so 2*cx estimates the calibrated width.

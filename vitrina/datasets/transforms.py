@@ -71,9 +71,16 @@ def _number(value, what: str) -> float:
 
 def _count(value, what: str) -> int:
     number = _number(value, what)
-    if not number.is_integer() or number <= 0:
+    if not number.is_integer() or not 0 < number < 2 ** 31:
         raise DatasetError(f"{what} is {_shown(value)}, not a positive whole number of pixels")
     return int(number)
+
+
+def _angle(value, what: str) -> float:
+    angle = _number(value, what)
+    if not 0 < angle < math.pi:
+        raise DatasetError(f"{what} is {_shown(value)}, not a field of view between 0 and pi radians")
+    return angle
 
 
 def _text(value, what: str) -> str:
@@ -148,8 +155,8 @@ def _frame_cameras(meta: dict, frames: list[dict], image_paths: list[Path], wher
             fx[k] = _number(get("fl_x"), f"{label}: fl_x")
             fy[k] = _number(get("fl_y", fx[k]), f"{label}: fl_y")
         elif get("camera_angle_x") is not None:
-            fx[k] = focal_from_fov(_number(get("camera_angle_x"), f"{label}: camera_angle_x"), w[k])
-            fy[k] = (focal_from_fov(_number(get("camera_angle_y"), f"{label}: camera_angle_y"), h[k])
+            fx[k] = focal_from_fov(_angle(get("camera_angle_x"), f"{label}: camera_angle_x"), w[k])
+            fy[k] = (focal_from_fov(_angle(get("camera_angle_y"), f"{label}: camera_angle_y"), h[k])
                      if get("camera_angle_y") else fx[k])
         else:
             raise DatasetError(f"{where}: frame {k} has no focal length (fl_x or camera_angle_x)")
