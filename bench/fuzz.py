@@ -305,6 +305,7 @@ def build_case(seeds: Path, campaign: str, case_id: int, seed: int, into: Path) 
         files = sorted(data.glob("transforms*.json"))
         target = pick(rng, files)
         target.write_bytes(encode_json(rng, mutate_json_doc(rng, json.loads(target.read_text()))))
+        swap_special_file(rng, data)
         return dataset_commands(rng, data, out)
     if campaign == "npz":
         shutil.copytree(seeds / "npz", data)
@@ -339,6 +340,22 @@ def dataset_commands(rng, data: Path, out: str) -> list[list[str]]:
     if rng.random() < TRAIN_SHARE:
         commands.append(["train", str(data), "-o", out, "--max-steps", "2", "--priors", "none"])
     return commands
+
+
+def swap_special_file(rng, data: Path) -> None:
+    """Sometimes: a dataset file replaced by a link to a device or a FIFO, or the point cloud's bytes damaged."""
+    choice = rng.random()
+    if choice > 0.12:
+        return
+    if choice < 0.04 and (data / "sparse_pc.ply").exists():
+        (data / "sparse_pc.ply").write_bytes(mutate_bytes(rng, (data / "sparse_pc.ply").read_bytes()))
+        return
+    target = pick(rng, sorted(data.glob("transforms*.json")) + sorted(data.rglob("*.png")) + [data / "sparse_pc.ply"])
+    target.unlink(missing_ok=True)
+    if choice < 0.10:
+        os.symlink(pick(rng, ["/dev/zero", "/dev/urandom", "/dev/null", str(data), "/proc/self/mem"]), target)
+    else:
+        os.mkfifo(target)
 
 
 def mutate_npz(rng, path: Path) -> None:

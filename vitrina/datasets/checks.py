@@ -45,7 +45,7 @@ def pose_problem(c2w: np.ndarray) -> str | None:
     if det < 0:
         return "its pose's rotation is a reflection (determinant -1), not a rotation"
     if np.abs(c2w[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-6:
-        return f"its pose's last row is {np.round(c2w[3], 6).tolist()}, not [0, 0, 0, 1]"
+        return f"its pose's last row is [{', '.join(f'{v:.6g}' for v in c2w[3])}], not [0, 0, 0, 1]"
     if np.abs(c2w[:3, 3]).max() > POSITION_LIMIT:
         return f"its camera sits {np.abs(c2w[:3, 3]).max():.3g} scene units away, beyond {POSITION_LIMIT:g}"
     return None

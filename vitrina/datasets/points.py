@@ -1,6 +1,8 @@
 """Sparse point clouds: PLY in and out (plyfile), and COLMAP's ``points3D.bin``."""
 from __future__ import annotations
 
+import os
+import stat
 import struct
 from pathlib import Path
 
@@ -13,12 +15,16 @@ from vitrina.datasets.scene import DatasetError
 def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """Vertices of a PLY file -> ``points: (P, 3)`` float64, ``colors: (P, 3)`` uint8 or None."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or /dev/zero would be read forever
+            raise DatasetError(f"point cloud {path} is not a regular file")
         vertex = PlyData.read(str(path))["vertex"]
+        points = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=-1).astype(np.float64)
     except FileNotFoundError:
         raise DatasetError(f"point cloud not found: {path}") from None
+    except DatasetError:
+        raise
     except Exception as exc:  # plyfile raises several types for malformed files
-        raise DatasetError(f"cannot read point cloud {path}: {exc}") from None
-    points = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=-1).astype(np.float64)
+        raise DatasetError(f"cannot read point cloud {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     names = vertex.data.dtype.names
     colors = None
     if all(c in names for c in ("red", "green", "blue")):

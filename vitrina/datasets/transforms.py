@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 
@@ -35,6 +36,8 @@ BLENDER_DEPTH_RANGE = 8.0
 def read_json(path: Path) -> dict:
     """A JSON file whose root is an object; a missing, non-UTF-8 or malformed one is a :class:`DatasetError`."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or /dev/zero would be read forever
+            raise DatasetError(f"{path} is not a regular file")
         with open(path, encoding="utf-8") as f:
             data = json.load(f)
     except FileNotFoundError:
