@@ -6,8 +6,8 @@ import pytest
 
 from vitrina.cli import VERBS, main
 
-DESIGN_VERBS = ["process", "segment", "train", "compose", "bake", "render", "view", "export", "eval", "run",
-                "demo", "info"]
+DESIGN_VERBS = ["process", "segment", "train", "compose", "bake", "render", "view", "export", "publish", "eval",
+                "run", "demo", "info"]
 
 
 def run_cli(*args):

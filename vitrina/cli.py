@@ -21,6 +21,7 @@ VERBS = {
     "render": "render an asset to images or a video (CPU reference player)",
     "view": "serve the WebGL2 / WebXR viewer for an asset on 127.0.0.1",
     "export": "export an asset or run as a GLB mesh or a PLY point cloud",
+    "publish": "an asset as a static web page for any host: the viewer, a poster, an embed snippet",
     "eval": "PSNR / SSIM / LPIPS and timings of a run or asset on held-out views",
     "run": "the whole chain: process -> segment -> train -> bake -> report",
     "demo": "the whole chain on the built-in synthetic product scene, then the viewer",
@@ -120,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     _segment_parser(verbs)
     _compose_parser(verbs)
     _view_parser(verbs)
+    _publish_parser(verbs)
     _chain_export_parsers(verbs)
     return parser
 
@@ -335,6 +337,39 @@ def cmd_view(args) -> int:
         raise VitrinaError(f"--port {args.port}: give 0 to 65535")
     serve(args.asset, ViewerConfig(host=args.host, port=args.port, open_browser=not args.no_open),
           log=lambda msg: print(msg, flush=True))
+    return 0
+
+
+def _publish_parser(verbs) -> None:
+    publish = verbs.choices["publish"]
+    publish.epilog = ("examples:\n  vitrina publish scene.vitrina -o site/ --title \"Steel watch\" --autorotate\n"
+                      "  cd site && python3 -m http.server 8000 --bind 127.0.0.1   # try it, then upload site/ anywhere\n"
+                      "site/README.txt lists the page's URL options (?autorotate=1&ui=0&scale=0.5) and its events.")
+    publish.add_argument("asset", type=Path, help="a .vitrina asset")
+    publish.add_argument("-o", "--out", type=Path, required=True, help="the folder to write (a static site)")
+    publish.add_argument("--title", help="the page's title (default: the asset's file name)")
+    publish.add_argument("--poster", action="store_true",
+                         help="show the poster and load the 3D view only on a click (default: load at once)")
+    publish.add_argument("--autorotate", action="store_true", help="turn the product slowly until the visitor moves it")
+    publish.add_argument("--background", metavar="COLOUR", help="background as #rrggbb or r,g,b in [0, 1] "
+                                                                "(default: the asset's)")
+    publish.add_argument("--overwrite", action="store_true", help="replace a site folder vitrina wrote")
+    publish.add_argument("--max-memory", metavar="SIZE", help="refuse a poster render needing more (default: half the RAM)")
+    publish.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def cmd_publish(args) -> int:
+    from vitrina.memory import parse_size
+    from vitrina.publish import publish
+
+    summary = publish(args.asset, args.out, args.title, args.poster, args.autorotate, args.background,
+                      args.overwrite, parse_size(args.max_memory),
+                      log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"{args.out}: {len(summary['files'])} files, {summary['bytes'] / 2 ** 20:.1f} MiB; try it with "
+          f"python3 -m http.server --bind 127.0.0.1 --directory {args.out}")
     return 0
 
 
@@ -604,6 +639,7 @@ def cmd_export(args) -> int:
 
 COMMANDS = {"info": cmd_info, "process": cmd_process, "segment": cmd_segment, "train": cmd_train,
             "compose": cmd_compose, "bake": cmd_bake, "render": cmd_render, "view": cmd_view, "export": cmd_export,
+            "publish": cmd_publish,
             "eval": cmd_eval, "run": cmd_run, "demo": cmd_demo}
 assert set(COMMANDS) == set(VERBS)
 

@@ -50,6 +50,8 @@ KINDS = {k.name: k for k in (
     Kind("chain", ("photos", "scene", "run", "asset.vitrina", "presets", "clip", "dynamic_run", "composition",
                    "composition.vitrina", "markers.json", "report.html", "report.json", "report", "pipeline.json",
                    "pipeline.log"), (("pipeline.json", ("input", "stages")),)),
+    Kind("site", ("index.html", "embed.html", "README.txt", "asset.vitrina", "poster.png", "*.js", "*.css",
+                  "*.glsl")),  # vitrina publish: the viewer's page files (vitrina/viewer/web) and the asset
     # vitrina batch: the products' chain folders live under products/, so user-chosen names never meet these
     Kind("catalogue", ("catalogue.json", "catalogue.html", "batch.log", "products", "thumbs", "running")),
 )}

@@ -18,6 +18,8 @@ export class CameraControls {
     this.elevation = (30 * Math.PI) / 180;
     this.eye = this.orbitEye();
     this.keys = new Set();
+    this.dragging = false;
+    this.lastInput = -Infinity; // performance.now() of the user's last drag, wheel or key
     this.speed = this.radius; // fly speed, scene units per second
     this.attach(element);
   }
@@ -47,8 +49,13 @@ export class CameraControls {
   attach(el) {
     let last = null;
     el.addEventListener('contextmenu', (e) => e.preventDefault());
-    el.addEventListener('pointerdown', (e) => { last = [e.clientX, e.clientY, e.button === 2 || e.shiftKey]; el.setPointerCapture(e.pointerId); });
-    el.addEventListener('pointerup', () => { last = null; });
+    el.addEventListener('pointerdown', (e) => {
+      last = [e.clientX, e.clientY, e.button === 2 || e.shiftKey];
+      this.dragging = true;
+      this.lastInput = performance.now();
+      el.setPointerCapture(e.pointerId);
+    });
+    el.addEventListener('pointerup', () => { last = null; this.dragging = false; this.lastInput = performance.now(); });
     el.addEventListener('pointermove', (e) => {
       if (!last) return;
       const [dx, dy] = [e.clientX - last[0], e.clientY - last[1]];
@@ -67,11 +74,16 @@ export class CameraControls {
     });
     el.addEventListener('wheel', (e) => {
       e.preventDefault();
+      this.lastInput = performance.now();
       if (this.mode === 'orbit') this.distance *= Math.exp(e.deltaY * 0.001);
       else this.speed *= Math.exp(-e.deltaY * 0.001);
       this.update();
     }, { passive: false });
-    window.addEventListener('keydown', (e) => { if (this.mode === 'fly') this.keys.add(e.key.toLowerCase()); });
+    window.addEventListener('keydown', (e) => {
+      if (this.mode !== 'fly') return;
+      this.keys.add(e.key.toLowerCase());
+      this.lastInput = performance.now();
+    });
     window.addEventListener('keyup', (e) => this.keys.delete(e.key.toLowerCase()));
   }
 
@@ -86,6 +98,12 @@ export class CameraControls {
     }
     if (moved) this.onChange();
     return moved;
+  }
+
+  // turn the orbit about +z by `radians` without telling onChange (autorotation is not the user's move)
+  spin(radians) {
+    this.azimuth += radians;
+    this.eye = this.orbitEye();
   }
 
   update() {

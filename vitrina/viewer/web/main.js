@@ -3,6 +3,8 @@
 // per headset frame in VR. Assets with dynamic objects get a time slider and play / pause: the clock
 // (seconds) drives every object, each looping at its own loop_hz, as `vitrina render` animates them.
 // `window.vitrina` exposes rendering of given cameras (at a given time) for tests and benchmarks.
+// The same page serves `vitrina view` and `vitrina publish`: options come from the page's config block
+// and the URL (pageOptions), and DOM events tell an embedding page what happens (emit).
 
 import { AssetError, parseAsset } from './asset.js';
 import { cameraFromJson, cameraToJson } from './camera.js';
@@ -15,10 +17,70 @@ const DESKTOP_FRAME_MS = 1000 / 60;
 const FOV_X_DEG = 40; // horizontal field of view of vitrina's orbit cameras (vitrina render --orbit)
 const STILL_MS = 250; // after this long without a change, draw once at full resolution
 const STALL_MS = 30000; // an asset download that brings no byte for this long has broken off
-const params = new URLSearchParams(location.search);
-const fixedScale = params.has('scale') ? Math.min(Math.max(Number(params.get('scale')), 0.05), 1) : null;
+const AUTOROTATE_RAD_S = (15 * Math.PI) / 180; // a slow turntable
+const AUTOROTATE_RESUME_MS = 3000; // autorotation waits this long after the user's last move
+const CAMERA_EVENT_MS = 250; // vitrina-camera-change fires at most this often (and once when moves stop)
 
 const $ = (id) => document.getElementById(id);
+
+// #rgb, #rrggbb (the # optional) or r,g,b in [0, 1] -> [r, g, b] in [0, 1]; null if it is none of these
+export function parseColour(text) {
+  const t = String(text).trim().replace(/^#/, '');
+  if (/^[0-9a-f]{3}$|^[0-9a-f]{6}$/i.test(t)) {
+    const hex = t.length === 3 ? [...t].map((c) => c + c).join('') : t;
+    return [0, 2, 4].map((i) => parseInt(hex.slice(i, i + 2), 16) / 255);
+  }
+  const v = t.split(',').map(Number);
+  return v.length === 3 && v.every((x) => Number.isFinite(x) && x >= 0 && x <= 1) ? v : null;
+}
+
+const DEFAULT_OPTIONS = {
+  autorotate: false, // turn the orbit slowly until the user moves it
+  ui: true, // the HUD and the toolbar
+  hud: true, // the HUD alone (publish turns it off)
+  play: false, // dynamic objects play from the start
+  scale: null, // a fixed resolution scale in [0.05, 1], or null for dynamic resolution
+  background: null, // [r, g, b] instead of the asset's background
+  poster: false, // show the poster until a click, and only then download the asset
+  posterImage: null, // the poster's URL (publish writes poster.png), shown while the asset loads
+};
+
+// The defaults, then the page's config block (index.html's #vitrina-config), then the URL's query
+// (?autorotate=1&ui=0&scale=0.5&background=ffffff&play=1&hud=0&poster=1), each over the one before.
+function pageOptions() {
+  let config = {};
+  try {
+    config = JSON.parse($('vitrina-config')?.textContent || '{}');
+  } catch (error) {
+    console.warn(`vitrina-config is not JSON (${error.message}); using the defaults`);
+  }
+  const options = { ...DEFAULT_OPTIONS, ...config };
+  const params = new URLSearchParams(location.search);
+  for (const key of ['autorotate', 'ui', 'hud', 'play', 'poster']) {
+    if (params.has(key)) options[key] = !['0', 'false', 'no', 'off'].includes(params.get(key).toLowerCase());
+  }
+  if (params.has('scale')) options.scale = Number(params.get('scale'));
+  if (params.has('background')) options.background = params.get('background');
+  const scale = Number(options.scale);
+  options.scale = options.scale !== null && Number.isFinite(scale) && scale > 0 ? Math.min(Math.max(scale, 0.05), 1) : null;
+  if (options.background !== null) {
+    const colour = Array.isArray(options.background) ? parseColour(options.background.join(','))
+      : parseColour(options.background);
+    if (colour === null) console.warn(`background ${options.background}: give #rrggbb or r,g,b in [0, 1]; using the asset's`);
+    options.background = colour;
+  }
+  return options;
+}
+
+const options = pageOptions();
+const fixedScale = options.scale;
+
+// A DOM event on window for scripts on this page, and the same as a message to the embedding page
+// when inside an <iframe> (events do not cross frames): {source: 'vitrina', type, detail}.
+function emit(type, detail = {}) {
+  window.dispatchEvent(new CustomEvent(type, { detail }));
+  if (window.parent !== window) window.parent.postMessage({ source: 'vitrina', type, detail }, '*');
+}
 const canvas = $('view');
 
 function showStatus(text, error = false) {
@@ -50,6 +112,7 @@ async function fetchAsset(url) {
       chunks.push(value);
       loaded += value.length;
       $('progress').value = total ? loaded / total : 0;
+      emit('vitrina-progress', { loaded, total });
       showStatus(`loading asset: ${(loaded / 2 ** 20).toFixed(1)}${total ? ` of ${(total / 2 ** 20).toFixed(1)}` : ''} MiB`);
     }
   } catch (error) {
@@ -91,7 +154,10 @@ class Viewer {
     const { fx, width, height } = orbitIntrinsics(canvas.width, canvas.height);
     const radius = 0.5 * Math.hypot(...asset.box[1].map((v, i) => v - asset.box[0][i]));
     const distance = radius / Math.sin(Math.atan((0.5 * Math.min(width, height)) / fx));
-    this.controls = new CameraControls(canvas, asset.box, distance, () => this.invalidate());
+    this.controls = new CameraControls(canvas, asset.box, distance, () => { this.invalidate(); this.cameraMoved(); });
+    this.cameraEventAt = -Infinity;
+    this.cameraEventTimer = null;
+    this.firstFrame = true;
     // the slider spans the longest loop; the clock itself runs on (each object wraps on its own)
     this.period = Math.max(0, ...asset.dynamic.map((o) => 1 / o.loopHz));
     this.time = 0; // seconds on the dynamic objects' clock
@@ -113,6 +179,26 @@ class Viewer {
     this.lastChange = performance.now();
   }
 
+  // vitrina-camera-change after the user's moves: at most every CAMERA_EVENT_MS, and once more when they stop
+  cameraMoved() {
+    clearTimeout(this.cameraEventTimer);
+    const now = performance.now();
+    if (now - this.cameraEventAt >= CAMERA_EVENT_MS) {
+      this.cameraEventAt = now;
+      emit('vitrina-camera-change', this.cameraState());
+    } else {
+      this.cameraEventTimer = setTimeout(() => this.cameraMoved(), CAMERA_EVENT_MS);
+    }
+  }
+
+  // {mode, eye, target (orbit), azimuthDeg, elevationDeg, distance}: scene units, +z up
+  cameraState() {
+    const c = this.controls;
+    const deg = (r) => (r * 180) / Math.PI;
+    return { mode: c.mode, eye: [...c.eye], target: [...c.target], azimuthDeg: deg(c.azimuth),
+             elevationDeg: deg(c.elevation), distance: c.distance };
+  }
+
   fitCanvas() {
     const size = [Math.round(canvas.clientWidth * devicePixelRatio), Math.round(canvas.clientHeight * devicePixelRatio)];
     if (canvas.width !== size[0] || canvas.height !== size[1]) [canvas.width, canvas.height] = size;
@@ -128,6 +214,11 @@ class Viewer {
     if (this.vr) return; // the headset drives frames while in VR
     this.controls.step(dt);
     if (this.playing) this.setTime(this.time + dt);
+    const c = this.controls;
+    if (options.autorotate && c.mode === 'orbit' && !c.dragging && now - c.lastInput > AUTOROTATE_RESUME_MS) {
+      c.spin(AUTOROTATE_RAD_S * dt);
+      this.invalidate();
+    }
     this.fitCanvas();
     const still = now - this.lastChange > STILL_MS;
     if (!this.dirty && (this.sharp || !still)) return;
@@ -137,12 +228,24 @@ class Viewer {
     const cam = { c2w: this.controls.cameraToWorld(), ...orbitIntrinsics(canvas.width, canvas.height) };
     const march = this.renderer.marchView(cam, cam.width, cam.height, scale);
     this.renderer.presentView(null, [0, 0, cam.width, cam.height], march);
+    if (this.firstFrame) this.shown(march);
     this.dirty = false;
     this.sharp = scale === (fixedScale ?? 1); // nothing left to refine once still
     this.drewLast = true;
     const readSamples = this.sharp && now - this.samplesAt > 1000;
     if (readSamples) this.samplesAt = now;
     this.hud(this.resolution.frameMs, scale, march, readSamples);
+  }
+
+  // The first frame is on screen: hide the poster and fire vitrina-load with the page's time to it
+  // (ms since navigation started; the GPU is waited for, so the figure is the frame's, not its queueing)
+  shown(march) {
+    this.firstFrame = false;
+    this.renderer.finish();
+    $('poster').hidden = true;
+    emit('vitrina-load', { firstFrameMs: performance.now(), bytes: this.asset.bytes, width: march.width,
+                           height: march.height, levels: this.asset.levels.length,
+                           dynamic: this.asset.dynamic.map((o) => o.name) });
   }
 
   // samples per ray need a blocking read of the march: only when readSamples (about once a second)
@@ -175,8 +278,11 @@ class Viewer {
                             (dt) => { if (this.playing) this.setTime(this.time + dt); });
     $('enter-vr').textContent = 'Exit VR';
     await this.vr.start();
+    emit('vitrina-enter-vr', { mode: 'immersive-vr' });
+    await this.vr.ended;
     this.vr = null;
     $('enter-vr').textContent = 'Enter VR';
+    emit('vitrina-exit-vr', {});
     this.invalidate();
   }
 
@@ -211,7 +317,27 @@ class Viewer {
   }
 }
 
+// With the poster option: the poster and a button; resolves on the click (the asset is not fetched before)
+function revealed() {
+  showStatus('');
+  $('progress').hidden = true;
+  $('reveal').hidden = false;
+  return new Promise((resolve) => $('reveal').addEventListener('click', () => {
+    $('reveal').hidden = true;
+    $('progress').hidden = false;
+    resolve();
+  }, { once: true }));
+}
+
 async function start() {
+  document.body.classList.toggle('no-ui', !options.ui);
+  document.body.classList.toggle('no-hud', !options.hud);
+  if (options.posterImage) {
+    $('poster').src = options.posterImage;
+    $('poster').hidden = false;
+    $('status').classList.add('over-poster');
+  }
+  if (options.poster && options.posterImage) await revealed();
   const gl = canvas.getContext('webgl2', { antialias: false, depth: false, xrCompatible: true });
   if (!gl) throw new Error('this browser has no WebGL2; use a current Chrome, Edge, Firefox or a headset browser');
   const [buffer, shader] = await Promise.all([
@@ -220,6 +346,8 @@ async function start() {
   ]);
   showStatus('preparing textures');
   const asset = parseAsset(buffer);
+  asset.bytes = buffer.byteLength;
+  if (options.background) asset.background = options.background;
   const renderer = new Renderer(gl, asset, shader);
   const viewer = new Viewer(gl, asset, renderer);
   $('hud-levels').textContent = `${asset.levels.length} (${renderer.stats.bricks} bricks, ${(renderer.stats.textureBytes / 2 ** 20).toFixed(0)} MiB)`;
@@ -239,6 +367,7 @@ async function start() {
     slider.addEventListener('input', (e) => viewer.setTime(Number(e.target.value)));
     $('play').addEventListener('click', () => viewer.togglePlay());
     viewer.setTime(0);
+    if (options.play) viewer.togglePlay();
   }
   const vrButton = $('enter-vr');
   if (await vrSupported()) {
@@ -255,9 +384,10 @@ async function start() {
 const ready = start().catch((error) => {
   const message = error instanceof AssetError ? `Cannot show this asset: ${error.message}` : `Viewer error: ${error.message}`;
   showStatus(message, true);
+  emit('vitrina-error', { message });
   throw new Error(message);
 });
-window.vitrina = { ready: ready.then(() => true) };
+window.vitrina = { ready: ready.then(() => true), options };
 ready.then((viewer) => Object.assign(window.vitrina, {
   viewer,
   renderCamera: (json, options) => viewer.renderCamera(json, options),

@@ -51,6 +51,7 @@ export class VRSession {
     this.captures = [];
   }
 
+  // resolves once the session runs; this.ended resolves when it ends
   async start() {
     const session = await navigator.xr.requestSession('immersive-vr');
     await this.gl.makeXRCompatible();
@@ -59,7 +60,6 @@ export class VRSession {
     this.session = session;
     this.ended = new Promise((resolve) => session.addEventListener('end', resolve));
     session.requestAnimationFrame((t, f) => this.frame(t, f));
-    return this.ended;
   }
 
   // the next frame's eye images as marched: [{eye, rgba (Uint8Array, top row first), samples, camera JSON}]
