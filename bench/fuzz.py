@@ -242,7 +242,8 @@ def mutate_json_doc(rng, doc):
                 node[pick(rng, JSON_KEYS)] = evil(rng) if rng.random() < 0.7 else mutate_number(rng, 1.0)
         elif kind == 4:
             frames = doc.get("frames") if isinstance(doc, dict) else None
-            if isinstance(frames, list) and frames and isinstance(frames[0], dict):
+            frames = [f for f in frames if isinstance(f, dict)] if isinstance(frames, list) else []
+            if frames:
                 frame = pick(rng, frames)
                 m = np.array(frame.get("transform_matrix", np.eye(4)), dtype=object)
                 with contextlib.suppress(Exception):

@@ -137,6 +137,8 @@ JSON_CASES = {  # name -> (edit of the parsed transforms.json, a piece of the ex
     "fisheye k4": (set_frame(1, "k4", 0.1), "fisheye"),
     "zero field of view": (lambda meta: [f.pop("fl_x") and f.pop("fl_y") and f.update(camera_angle_x=0.0)
                                          for f in meta["frames"]] and None, "not a field of view"),
+    "tiny field of view": (lambda meta: [f.pop("fl_x") and f.pop("fl_y") and f.update(camera_angle_x=1e-308)
+                                         for f in meta["frames"]] and None, "not all finite"),
     "width a word": (set_frame(0, "w", "wide"), "not a finite number"),
     "width zero": (set_frame(0, "w", 0), "not a positive whole number"),
     "width fractional": (set_frame(0, "w", 40.5), "not a positive whole number"),

@@ -201,4 +201,5 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
 
 def focal_from_fov(fov_x: float, width: float) -> float:
     """Focal length in pixels from a horizontal field of view in radians."""
-    return 0.5 * width / np.tan(0.5 * fov_x)
+    with np.errstate(divide="ignore", over="ignore"):  # a view near 0 wide: an infinite focal, for the checks to refuse
+        return 0.5 * width / np.tan(0.5 * fov_x)

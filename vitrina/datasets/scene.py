@@ -35,6 +35,9 @@ class Scene:
     - splits: name -> int64 frame indices (e.g. "train", "val", "test").
     - scene_box: ``(2, 3)`` min/max corner of the region to reconstruct, scene units.
     - background: RGB in [0, 1] that RGBA images are composited onto.
+
+    Construction refuses, in one :class:`DatasetError` line naming the frame, a camera no stage could
+    use (:func:`vitrina.datasets.checks.check_cameras`), and a malformed background, point cloud or box.
     """
 
     cameras: Cameras
