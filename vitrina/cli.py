@@ -19,7 +19,7 @@ VERBS = {
     "compose": "place a dynamic object in a static scene from 4+ marker points",
     "bake": "bake a trained run into a compact .vitrina asset (LOD, pruning, quantization)",
     "render": "render an asset to images or a video (CPU reference player)",
-    "view": "serve the WebGL2 / WebXR viewer for an asset on 127.0.0.1",
+    "view": "serve the WebGL2 / WebXR viewer for an asset on 127.0.0.1 (--lan: https for a headset on Wi-Fi)",
     "export": "export an asset or run as a GLB mesh or a PLY point cloud",
     "publish": "an asset as a static web page for any host: the viewer, a poster, an embed snippet",
     "eval": "PSNR / SSIM / LPIPS and timings of a run or asset on held-out views",
@@ -323,11 +323,15 @@ def _view_parser(verbs) -> None:
     view.epilog = ("examples:\n  vitrina view scene.vitrina\n"
                    "  vitrina view scene.vitrina --port 8080 --no-open\n"
                    "  vitrina view scene.vitrina --host 0.0.0.0   # other machines too (WebXR itself needs localhost or https:\n"
-                   "                                              # for a USB headset use adb reverse tcp:8000 tcp:8000)")
+                   "                                              # for a USB headset use adb reverse tcp:8000 tcp:8000)\n"
+                   "  vitrina view scene.vitrina --lan            # a headset on the same Wi-Fi: https, a URL and a QR code")
     view.add_argument("asset", type=Path, help="a .vitrina asset")
     view.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0: any free port)")
     view.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     view.add_argument("--no-open", action="store_true", help="do not open a browser tab")
+    view.add_argument("--lan", nargs="?", const="auto", metavar="ADDRESS",
+                      help="serve HTTPS on this machine's LAN address (or ADDRESS) with a self-signed certificate "
+                           "made here, for a headset on the same Wi-Fi (WebXR needs https); prints a QR code")
 
 
 def cmd_view(args) -> int:
@@ -335,9 +339,29 @@ def cmd_view(args) -> int:
 
     if not 0 <= args.port <= 65535:
         raise VitrinaError(f"--port {args.port}: give 0 to 65535")
-    serve(args.asset, ViewerConfig(host=args.host, port=args.port, open_browser=not args.no_open),
-          log=lambda msg: print(msg, flush=True))
+    config = ViewerConfig(host=args.host, port=args.port, open_browser=not args.no_open)
+    if args.lan is not None:
+        config = _lan_config(args, config)
+    serve(args.asset, config, log=lambda msg: print(msg, flush=True))
     return 0
+
+
+def _lan_config(args, config):
+    """``view --lan [ADDRESS]``: HTTPS on the LAN address (found, or given as an IP address of this machine)."""
+    import ipaddress
+    from dataclasses import replace
+
+    from vitrina.viewer.tls import lan_address
+
+    if args.host != "127.0.0.1":
+        raise VitrinaError("--lan and --host: give one (--lan listens on the LAN address, over https)")
+    address = lan_address() if args.lan == "auto" else args.lan
+    try:
+        ipaddress.ip_address(address)
+    except ValueError:
+        raise VitrinaError(f"--lan {address}: give an IP address of this machine (e.g. 192.168.1.20), or none to "
+                           "find it") from None
+    return replace(config, host=address, tls=True)
 
 
 def _publish_parser(verbs) -> None:

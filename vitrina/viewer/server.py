@@ -8,6 +8,10 @@ A request must name this server in its ``Host`` header (a loopback name, the ``-
 IP address when listening on every interface): a page on another site that re-points its own DNS
 name at 127.0.0.1 (DNS rebinding) sends its own name there, and gets 421, never the asset. A fixed
 pool of worker threads serves connections in turn, each dropped once idle for ``read_timeout``.
+
+With ``tls`` (``vitrina view --lan``) the same server speaks HTTPS only, with a certificate made on
+this machine for the address it listens on (:mod:`vitrina.viewer.tls`); the TLS handshake runs in the
+worker, under the same timeout, so a client that stalls in it holds one worker, never the listener.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import os
 import queue
 import re
 import socket
+import ssl
 import sys
 import threading
 import webbrowser
@@ -51,6 +56,8 @@ class ViewerConfig:
     port: int = 8000  # 0: any free port
     open_browser: bool = True
     read_timeout: float = 15.0  # seconds a connection may sit idle (or stall mid-request) before it is dropped
+    tls: bool = False  # HTTPS with a self-signed certificate for ``host`` (an IP address): vitrina view --lan
+    tls_dir: Path | None = None  # where that certificate is kept (default: vitrina.viewer.tls.tls_dir())
 
 
 def routes(asset: Path) -> dict[str, tuple[Path, str]]:
@@ -226,6 +233,14 @@ class ViewerServer(HTTPServer):
         self.host_names = LOOPBACK_NAMES | {f"[{bound}]" if ":" in bound else bound}
         self.address_family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
         self._connections: queue.SimpleQueue = queue.SimpleQueue()
+        self.tls, self.certificate = None, None
+        if config.tls:
+            from vitrina.viewer.tls import server_context
+
+            if not _is_ip_literal(config.host) or bound in WILDCARD_HOSTS:
+                raise VitrinaError(f"HTTPS needs the one IP address to listen on (its certificate names it), "
+                                   f"not {config.host!r}")
+            self.tls, self.certificate = server_context(config.host, config.tls_dir)
         try:
             super().__init__((config.host, config.port), _Handler)
         except OSError as exc:
@@ -247,6 +262,9 @@ class ViewerServer(HTTPServer):
         while (item := self._connections.get()) is not None:
             request, client_address = item
             try:
+                if self.tls is not None:
+                    request.settimeout(self.read_timeout)  # a stalled handshake is dropped like an idle client
+                    request = self.tls.wrap_socket(request, server_side=True)
                 self.finish_request(request, client_address)
             except Exception:  # noqa: BLE001 (one connection's failure must not end its worker)
                 self.handle_error(request, client_address)
@@ -254,7 +272,8 @@ class ViewerServer(HTTPServer):
                 self.shutdown_request(request)
 
     def handle_error(self, request, client_address):
-        if not isinstance(sys.exc_info()[1], OSError):  # a client going away is no error of ours
+        # a client going away, or one not speaking TLS to HTTPS (ssl.SSLError is one), is no error of ours
+        if not isinstance(sys.exc_info()[1], OSError):
             super().handle_error(request, client_address)
 
     def server_close(self):
@@ -267,7 +286,8 @@ class ViewerServer(HTTPServer):
         host, port = self.server_address[:2]
         if host in ("0.0.0.0", "::"):
             host = "127.0.0.1"  # reachable from this machine; other machines use this machine's address
-        return f"http://{f'[{host}]' if ':' in host else host}:{port}/"
+        scheme = "https" if self.tls is not None else "http"
+        return f"{scheme}://{f'[{host}]' if ':' in host else host}:{port}/"
 
 
 def make_server(asset: Path, config: ViewerConfig = ViewerConfig()) -> ViewerServer:
@@ -285,6 +305,13 @@ def serve(asset: Path, config: ViewerConfig = ViewerConfig(), log=print) -> None
     with make_server(asset, config) as server:
         try:  # Ctrl-C at any moment from here on, even before the first request, is a clean stop
             log(f"viewing {asset} at {server.url}  (Ctrl-C stops)")
+            if server.tls is not None:
+                from vitrina.viewer.tls import fingerprint, qr_text
+
+                log(qr_text(server.url))
+                log(f"open {server.url} in the headset's browser (on the same Wi-Fi), or scan the code; it warns once "
+                    f"about the self-signed certificate: accept it if its SHA-256 fingerprint is "
+                    f"{fingerprint(server.certificate)}")
             if config.open_browser:
                 webbrowser.open(server.url)
             server.serve_forever()
