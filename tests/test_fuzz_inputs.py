@@ -297,10 +297,6 @@ NPZ_CASES = {
 @pytest.mark.parametrize("name", sorted(NPZ_CASES))
 def test_malformed_dnerf_npz_is_one_line(name, workspace, capsys):
     overrides, expected = NPZ_CASES[name]
-    poses = np.tile(np.eye(4), (4, 1, 1))
-    poses[:, 2, 3] = 4.0
-    if "poses" in overrides and overrides["poses"].shape == (4, 4, 4):
-        overrides["poses"][:, 2, 3] = 4.0
     npz = write_npz(workspace / "data", **overrides)
     run_main(["info", npz], capsys, workspace, expected)
 
