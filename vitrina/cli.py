@@ -20,7 +20,7 @@ VERBS = {
     "bake": "bake a trained run into a compact .vitrina asset (LOD, pruning, quantization)",
     "render": "render an asset to images or a video (CPU reference player)",
     "view": "serve the WebGL2 / WebXR viewer for an asset on 127.0.0.1 (--lan: https for a headset on Wi-Fi)",
-    "export": "export an asset or run as a GLB mesh or a PLY point cloud",
+    "export": "export an asset or run as a GLB mesh, a PLY point cloud or 3D Gaussian splats",
     "publish": "an asset as a static web page for any host: the viewer, a poster, an embed snippet",
     "eval": "PSNR / SSIM / LPIPS and timings of a run or asset on held-out views",
     "run": "the whole chain: process -> segment -> train -> bake -> report",
@@ -591,15 +591,22 @@ def _chain_export_parsers(verbs) -> None:
     export = verbs.choices["export"]
     export.epilog = ("examples:\n  vitrina export scene.vitrina -o scene.glb --faces 100000\n"
                      "  vitrina export run/ --format ply -o points.ply\n"
-                     "GLB is +Y up (glTF), one scene unit = 1 m; PLY stays in vitrina's +Z-up frame.")
+                     "  vitrina export scene.vitrina --format splat -o product.ply --max-splats 500000\n"
+                     "GLB and splats are +Y up (glTF, splat viewers), one scene unit = 1 m; a point PLY stays in\n"
+                     "vitrina's +Z-up frame.")
     export.add_argument("source", type=Path, help="a .vitrina asset or a run folder")
     export.add_argument("-o", "--out", type=Path, required=True, help="the .glb or .ply file to write")
-    export.add_argument("--format", choices=["glb", "ply"], help="default: from the file name")
+    export.add_argument("--format", choices=["glb", "ply", "splat"],
+                        help="default: from the file name; splat: 3D Gaussian splats as the standard 3DGS PLY")
     export.add_argument("--faces", type=int, default=200_000, help="GLB: triangles after simplification (default 200000)")
     export.add_argument("--surface", type=float, default=0.5,
                         help="iso-level as a share of solid matter's density (default 0.5: half-maximum)")
     export.add_argument("--iso", type=float, help="an explicit iso density per scene unit (overrides --surface)")
     export.add_argument("--level", type=int, default=0, help="asset LOD level to export (default 0, the finest)")
+    export.add_argument("--min-opacity", type=float, default=0.02,
+                        help="splat: leave out voxels whose opacity 1 - exp(-sigma * voxel) is below this (default 0.02)")
+    export.add_argument("--max-splats", type=int,
+                        help="splat: at most this many: the asset's coarser LOD levels first, then the faintest dropped")
     export.add_argument("--overwrite", action="store_true", help="replace a file vitrina wrote")
     export.add_argument("--max-memory", metavar="SIZE", help="refuse an export needing more (default: half the RAM)")
     export.add_argument("--json", action="store_true", help="print the export summary as JSON")
@@ -649,11 +656,17 @@ def cmd_export(args) -> int:
 
     fmt = args.format or args.out.suffix.lower().lstrip(".")
     config = ExportConfig(format=fmt, faces=args.faces, surface=args.surface, iso=args.iso, level=args.level,
-                          max_memory=parse_size(args.max_memory))
+                          max_memory=parse_size(args.max_memory), min_opacity=args.min_opacity,
+                          max_splats=args.max_splats)
     summary = export(args.source, args.out, config, args.overwrite,
                      log=lambda msg: print(msg, file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(summary, indent=2))
+        return 0
+    if fmt == "splat":
+        reduced = f" ({summary['reduced']})" if summary["reduced"] else ""
+        print(f"{args.out}: {summary['splats']} splats{reduced}, SH degree {summary['sh_degree']}, "
+              f"{summary['bytes'] / 2 ** 20:.1f} MiB, {summary['seconds']:.0f} s")
         return 0
     count = f"{summary['faces']} triangles" if fmt == "glb" else f"{summary['points']} points"
     print(f"{args.out}: {count}, {summary['bytes'] / 2 ** 20:.1f} MiB, iso density {summary['iso_density']:.3g}, "

@@ -23,14 +23,15 @@ from vitrina.errors import VitrinaError
 from vitrina.export.volume import DensityVolume, load_volume
 from vitrina.outputs import atomic_file, check_file
 
-FORMATS = ("glb", "ply")
+FORMATS = ("glb", "ply", "splat")
+SUFFIXES = {"glb": ".glb", "ply": ".ply", "splat": ".ply"}  # splat: the 3DGS PLY (vitrina.export.splat)
 SOLID_PERCENTILE = 99.9  # of the samples: the density inside solid matter, robust to a few hot voxels
 Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # row vectors: p @ M.T
 
 
 @dataclass
 class ExportConfig:
-    format: str = "glb"  # "glb" (mesh) or "ply" (point cloud)
+    format: str = "glb"  # "glb" (mesh), "ply" (point cloud) or "splat" (3D Gaussian splats, a PLY)
     faces: int = 200_000  # GLB: triangles after simplification (a WebXR page stays fluid below ~500k)
     surface: float = 0.5  # iso-level as a share of the density of solid matter (99.9th percentile)
     iso: float | None = None  # an explicit iso density per scene unit (overrides ``surface``)
@@ -38,6 +39,8 @@ class ExportConfig:
     min_component: float = 0.01  # GLB: drop connected pieces with fewer than this share of the triangles
     max_points: int = 2_000_000  # PLY: keep at most this many points (evenly strided)
     max_memory: int | None = None  # bytes the dense volume may take; None: half the machine's RAM
+    min_opacity: float = 0.02  # splat: voxels whose alpha (1 - exp(-sigma * voxel)) is below this are left out
+    max_splats: int | None = None  # splat: at most this many (coarser LOD levels first, then the faintest dropped)
 
     def __post_init__(self):
         if self.format not in FORMATS:
@@ -119,8 +122,14 @@ def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overw
            log=print) -> dict:
     """``vitrina export``: an asset or run -> ``out`` (.glb or .ply); returns what was written."""
     source, out = Path(source), Path(out)
-    check_file(out, (f".{config.format}",), overwrite, inputs=[source])
+    check_file(out, (SUFFIXES[config.format],), overwrite, inputs=[source])
     start = time.perf_counter()
+    if config.format == "splat":
+        from vitrina.export.splat import export_splats
+
+        report = export_splats(source, out, config.level, config.min_opacity, config.max_splats, config.max_memory)
+        return {"source": str(source), "out": str(out), "format": "splat", **report, "bytes": out.stat().st_size,
+                "seconds": round(time.perf_counter() - start, 2)}
     volume = load_volume(source, config.level, config.max_memory)
     log(f"  {source}: {'x'.join(map(str, volume.sigma.shape))} samples, spacing {volume.spacing.min():.4g}")
     report = {"source": str(source), "out": str(out), "format": config.format}
