@@ -28,7 +28,7 @@ from vitrina.bake import bake, preset, render_field
 from vitrina.cameras import Cameras
 from vitrina.evaluate import psnr
 from vitrina.player import PlayerScene, RenderConfig
-from vitrina.train.checkpoint import load_field
+from vitrina.checkpoint import load_field
 
 EXACT = RenderConfig(early_stop=1e-3, lod=False)  # the field renderer's termination, level 0 only
 VARIANTS = {"dense": RenderConfig(skip=False, early_stop=0.0, lod=False),

@@ -26,7 +26,8 @@ import numpy as np
 import pycolmap
 
 from vitrina import datasets
-from vitrina.capture import CaptureConfig, pose_errors, process
+from vitrina.capture import CaptureConfig, process
+from vitrina.sfm import pose_errors
 
 DATA = Path(os.environ.get("VITRINA_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 BLURRED, OCCLUDED = (5, 14), (8, 17)  # fern photos damaged in the robustness case

@@ -26,7 +26,8 @@ import numpy as np
 
 from vitrina.datasets import PRODUCT, load
 from vitrina.evaluate import psnr, ssim
-from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer, resize_scene
+from vitrina.train.clips import resize_scene
+from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -52,8 +53,9 @@ def dynamic_ssim(trainer: DynamicTrainer, camera: int, frames: int) -> float:
     return float(np.mean([ssim(a, b) for a, b in zip(renders[:-1], renders[1:])]))
 
 
-def run_scene(case: str, budget: float, every: int, dynamic_frames: int) -> dict:
+def run_scene(case: str, budget: float, every: int, dynamic_frames: int, max_steps: int | None = None) -> dict:
     base, overrides = ABLATIONS.get(case, (case, {}))
+    overrides = overrides | ({"max_steps": max_steps} if max_steps else {})
     folder, scale = SCENES[base]
     scene = resize_scene(load(DATA / folder), scale)
     train, test = scene.splits["train"], scene.splits["test"][::every]
@@ -84,7 +86,6 @@ def run_compose(budget: float) -> dict:
     from vitrina.compose import compose_runs, eval_composition
     from vitrina.compose.synth import make_synth_composition
     from vitrina.synth import SynthConfig
-    from vitrina.train.dynamic import train_dynamic_run
     from vitrina.train.run import train_run
     from vitrina.train.trainer import TrainConfig
 
@@ -92,7 +93,7 @@ def run_compose(budget: float) -> dict:
         tmp = Path(tmp)
         inputs = make_synth_composition(tmp / "data", SynthConfig(product="watch", width=200, height=150), n_frames=30)
         train_run(inputs.static, tmp / "room_run", TrainConfig(budget_minutes=budget, box="points"), log=lambda r: None)
-        train_dynamic_run(inputs.dynamic, tmp / "product_run", DynamicTrainConfig(budget_minutes=budget, matte=True),
+        train_run(inputs.dynamic, tmp / "product_run", DynamicTrainConfig(budget_minutes=budget, matte=True),
                           holdout_views="::5", log=lambda r: None)
         report = compose_runs(tmp / "room_run", tmp / "product_run", inputs.markers, tmp / "composition")
         held = eval_composition(tmp / "composition", inputs.truth, "train", 5, tmp / "eval")
@@ -209,12 +210,14 @@ def main() -> None:
     parser.add_argument("--budget-minutes", type=float, default=20.0)
     parser.add_argument("--every", type=int, default=3, help="score every N-th test frame (default 3)")
     parser.add_argument("--dynamic-frames", type=int, default=8)
+    parser.add_argument("--max-steps", type=int, help="a step budget too (with a large --budget-minutes: a comparison "
+                                                       "that a loaded machine cannot skew)")
     parser.add_argument("--tag", help="store the result as <case>_<tag> (e.g. the same case at another budget)")
     parser.add_argument("--report", action="store_true")
     args = parser.parse_args()
     if args.case:
         result = (run_compose(args.budget_minutes) if args.case == "compose" else run_cost() if args.case == "cost"
-                  else run_scene(args.case, args.budget_minutes, args.every, args.dynamic_frames))
+                  else run_scene(args.case, args.budget_minutes, args.every, args.dynamic_frames, args.max_steps))
         (RESULTS / "dynamic").mkdir(parents=True, exist_ok=True)
         name = f"{args.case}_{args.tag}" if args.tag else args.case
         result["case"] = name

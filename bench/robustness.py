@@ -33,8 +33,9 @@ from rich.console import Console
 from rich.table import Table
 
 from vitrina import datasets
-from vitrina.capture import triangulate_known_poses
-from vitrina.capture.intake import Shot, check_shots, measure, to_rgb8
+from vitrina.sfm import triangulate_known_poses
+from vitrina.capture.intake import Shot, check_shots, measure
+from vitrina.images import to_rgb8
 from vitrina.capture.pipeline import CaptureConfig
 from vitrina.evaluate import psnr, ssim
 from vitrina.synth import SynthConfig, render_static

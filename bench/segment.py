@@ -90,7 +90,7 @@ def measure(case: str, scene: Scene, truth: list[np.ndarray], config: SegmentCon
 
 def with_points(scene: Scene) -> Scene:
     """The scene with SfM points, so that variants compare the cuts and not the triangulation."""
-    from vitrina.capture import triangulate_known_poses
+    from vitrina.sfm import triangulate_known_poses
 
     return scene if scene.points is not None else triangulate_known_poses(scene)
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from vitrina import datasets
+from vitrina.configs import override
 from vitrina.evaluate import psnr, ssim
 from vitrina.fields.grid import GridFieldConfig
 from vitrina.train import SEMANTIC_WEIGHTS, TrainConfig, Trainer
@@ -101,7 +102,7 @@ def save_run(trainer, name: str, train, out: Path) -> None:
 def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,
         save_dir: Path | None = None, max_steps: int = 100_000, sh_degree: int = 0,
         appearance_loss: str | None = None, alpha_weight: float | None = None,
-        distortion: float | None = None, ndc: bool = True) -> dict:
+        distortion: float | None = None, ndc: bool = True, sets: list[str] = ()) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
@@ -117,6 +118,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
     if distortion is not None:
         config.distortion = distortion
     config.ndc = ndc
+    config = override(config, list(sets))  # the same NAME=VALUE settings as vitrina train --set
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
     probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
@@ -169,6 +171,8 @@ def main() -> None:
                         help="weight of the distortion regulariser (default: the trainer's; 0: off)")
     parser.add_argument("--no-ndc", action="store_true",
                         help="train a forward-facing capture (fern) in world space, not in NDC (the baseline of TrainConfig.ndc)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="any other training setting, as vitrina train --set (e.g. --set lr=0.2)")
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
                         help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
@@ -181,7 +185,7 @@ def main() -> None:
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
             options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=sh_degree,
                            appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
-                           distortion=args.distortion, ndc=not args.no_ndc)
+                           distortion=args.distortion, ndc=not args.no_ndc, sets=args.set)
             new = [run(name, priors, args.budget_minutes, args.probe_seconds, **options)]
             if priors and args.semantic_ablation:
                 new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True, **options))

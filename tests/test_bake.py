@@ -184,7 +184,7 @@ def test_a_non_cubic_box_bakes_to_cubic_voxels_and_loads():
 def test_baking_a_view_dependent_field_keeps_it_and_says_so(tmp_path):
     from vitrina.asset import read_asset
     from vitrina.bake import bake_run
-    from vitrina.train.checkpoint import save_field
+    from vitrina.checkpoint import save_field
 
     for degree, kept in ((0, True), (1, True), (1, False)):
         messages = []
@@ -241,7 +241,7 @@ def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp
     from vitrina.datasets import load
     from vitrina.fields.background import EnvironmentMap
     from vitrina.train import TrainConfig, Trainer
-    from vitrina.train.checkpoint import load_field
+    from vitrina.checkpoint import load_field
     from vitrina.train.run import save_run_checkpoint
 
     env = EnvironmentMap(8)

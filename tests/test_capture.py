@@ -15,9 +15,9 @@ import pytest
 from PIL import Image
 
 from vitrina import datasets
-from vitrina.capture import (CaptureConfig, CaptureError, intake, pose_errors, process,
-                             triangulate_known_poses)
+from vitrina.capture import CaptureConfig, CaptureError, intake, process
 from vitrina.cli import main
+from vitrina.sfm import pose_errors, triangulate_known_poses
 from vitrina.segment import class_ious
 
 FERN_ROTATION_DEG, FERN_CENTER_REL = 1.0, 0.02  # the capture's acceptance bounds
@@ -117,9 +117,11 @@ def test_video_takes_sharp_frames_and_overwrites_only_when_asked(data_dir, fern,
     out.mkdir()
     (out / "mine.txt").write_text("not vitrina's")
     assert main(["process", str(clip), "-o", str(out), "--frames", "10"]) == 1  # exists, no --overwrite
-    assert (out / "mine.txt").exists()
-    assert main(["process", str(clip), "-o", str(out), "--frames", "10", "--overwrite"]) == 0
-    assert not (out / "mine.txt").exists()
+    assert main(["process", str(clip), "-o", str(out), "--frames", "10", "--overwrite"]) == 1  # not vitrina's
+    assert (out / "mine.txt").read_text() == "not vitrina's"
+    (out / "mine.txt").unlink()
+    assert main(["process", str(clip), "-o", str(out), "--frames", "10"]) == 0
+    assert main(["process", str(clip), "-o", str(out), "--frames", "10", "--overwrite"]) == 0  # vitrina's own
     report = json.loads((out / "capture_report.json").read_text())
     assert report["kind"] == "video" and report["sfm"]["matcher"] == "sequential"
     frames = [int(im["name"].split("_")[1]) for im in report["images"]]

@@ -7,7 +7,7 @@ import pytest
 from vitrina.cli import VERBS, main
 
 DESIGN_VERBS = ["process", "segment", "train", "compose", "bake", "render", "view", "export", "publish", "eval",
-                "run", "demo", "info"]
+                "run", "demo", "batch", "info"]
 
 
 def run_cli(*args):

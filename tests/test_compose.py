@@ -71,7 +71,7 @@ def composition(tmp_path_factory):
     """Tiny synth room and watch runs (a few seconds each; the watch matted), composed from 4 markers + 2
     outliers. The room keeps the scene box: at 48x36 and 150 steps a box around the room is too coarse
     (composite 18.5 vs 20.0 dB; the bench's 200x150 room gains 8.5 dB from it)."""
-    from vitrina.train.dynamic import DynamicTrainConfig, train_dynamic_run
+    from vitrina.train.dynamic import DynamicTrainConfig
     from vitrina.train.run import train_run
     from vitrina.train.trainer import TrainConfig
 
@@ -84,7 +84,7 @@ def composition(tmp_path_factory):
     train_run(inputs.static, tmp / "room", TrainConfig(budget_minutes=10, max_steps=150, resolution_schedule=schedule),
               max_renders=0, log=lambda r: None)
     tiny = DeformationFieldConfig(hidden=32, position_frequencies=4, time_frequencies=3)  # the mechanism, small
-    train_dynamic_run(inputs.dynamic, tmp / "watch", DynamicTrainConfig(
+    train_run(inputs.dynamic, tmp / "watch", DynamicTrainConfig(
         budget_minutes=10, max_steps=60, resolution_schedule=schedule, rays_per_step=512, deformation=tiny,
         occupancy_warmup=30, occupancy_every=30, occupancy_times=4, matte=True), holdout_views="::5", max_renders=0,
         log=lambda r: None)

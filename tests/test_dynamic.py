@@ -234,8 +234,8 @@ def test_matte_isolates_the_product_and_its_alpha_loss_makes_it_opaque(clip):
     from dataclasses import replace
 
     from vitrina.render.deformed import render_image_deformed
-    from vitrina.train.dynamic import (DynamicTrainConfig, DynamicTrainer, dynamic_labels, matte_colour_for,
-                                       matte_scene)
+    from vitrina.train.clips import dynamic_labels, matte_colour_for, matte_scene
+    from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer
 
     scene, train, test = clip
     labels = dynamic_labels(scene, None)

@@ -11,7 +11,7 @@ from vitrina.bake import bake_run, preset
 from vitrina.cli import main
 from vitrina.export import Z_UP_TO_Y_UP, ExportConfig, export
 from vitrina.fields.grid import GridField, GridFieldConfig
-from vitrina.train.checkpoint import save_field
+from vitrina.checkpoint import save_field
 
 RADIUS = 0.5  # scene units
 RES = 48  # field vertices per axis over [-1, 1]^3: a vertex every 0.0426

@@ -37,7 +37,7 @@ def test_upsample_keeps_the_function():
 
 def test_checkpoint_round_trip_is_exact(tmp_path):
     from vitrina.render import OccupancyGrid
-    from vitrina.train.checkpoint import load_field, save_field
+    from vitrina.checkpoint import load_field, save_field
 
     field = GridField(GridFieldConfig(resolution=10, sh_degree=1), [[-1.0, -2, -1], [1.0, 2, 1]])
     with torch.no_grad():
@@ -94,7 +94,7 @@ def test_tv_on_random_blocks_is_the_full_tv_in_expectation_and_its_gradient_exac
 
 
 def test_sparse_grid_is_the_dense_grid_with_empty_vertices_and_checkpoints_round_trip(tmp_path):
-    from vitrina.train.checkpoint import load_field, save_field
+    from vitrina.checkpoint import load_field, save_field
 
     sparse, dense, keep = sparse_and_masked_dense(sh_degree=1)
     assert sparse.sparse and len(sparse.density) == int(keep.sum()) + 1 < 0.4 * len(dense.density)

@@ -12,7 +12,7 @@ from vitrina.render.fused import render_rays_fused
 from vitrina.render.ndc import NDC
 from vitrina.render.views import camera_rays
 from vitrina.train import TrainConfig, Trainer
-from vitrina.train.checkpoint import load_field, save_field
+from vitrina.checkpoint import load_field, save_field
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ from vitrina.errors import VitrinaError
 from vitrina.memory import parse_size
 from vitrina.outputs import MARKER, check_file, check_folder, folder_kind, make_folder
 from vitrina.train import TrainConfig, Trainer
-from vitrina.train.checkpoint import save_field
+from vitrina.checkpoint import save_field
 from vitrina.train.run import train_run
 
 SMALL = dict(max_steps=60, budget_minutes=5, rays_per_step=1024, resolution_schedule=((0.0, 32), (0.5, 48)),
@@ -238,7 +238,7 @@ def _interrupt(monkeypatch, at_step: int, fail_save: str) -> None:
     """Ctrl-C at ``at_step``; the checkpoint written on the way out is interrupted too (a second Ctrl-C)
     inside ``torch.save`` of ``fail_save``, after part of the file is on disk."""
     interrupted = []
-    original_step, original_save = Trainer._train_step, torch.save
+    original_step, original_save = Trainer.train_step, torch.save
 
     def step(self, *args):
         if self.step == at_step:
@@ -252,7 +252,7 @@ def _interrupt(monkeypatch, at_step: int, fail_save: str) -> None:
             raise KeyboardInterrupt
         return original_save(obj, path, *args, **kwargs)
 
-    monkeypatch.setattr(Trainer, "_train_step", step)
+    monkeypatch.setattr(Trainer, "train_step", step)
     monkeypatch.setattr(torch, "save", save)
 
 

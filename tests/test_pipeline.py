@@ -17,7 +17,7 @@ from vitrina.datasets import load
 from vitrina.evaluate import psnr
 from vitrina.export import Z_UP_TO_Y_UP
 from vitrina.pipeline import STATE, tiny_demo_config
-from vitrina.train.checkpoint import load_field
+from vitrina.checkpoint import load_field
 from vitrina.train.trainer import Trainer
 
 
@@ -28,7 +28,7 @@ INTERRUPT_AT = 30  # training step at which the first demo invocation is interru
 def demo_out(tmp_path_factory):
     """The tiny demo, interrupted once during training and then run again to the end."""
     out = tmp_path_factory.mktemp("demo") / "demo"
-    original = Trainer._train_step
+    original = Trainer.train_step
 
     def interrupt(self, *args, **kwargs):
         if self.step == INTERRUPT_AT:
@@ -36,7 +36,7 @@ def demo_out(tmp_path_factory):
         return original(self, *args, **kwargs)
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(Trainer, "_train_step", interrupt)
+        patch.setattr(Trainer, "train_step", interrupt)
         assert main(["demo", "-o", str(out), "--no-view", "--tiny"]) == 1
     state = json.loads((out / STATE).read_text())
     assert list(state["stages"]) == ["process"]  # training was not finished, so not recorded

@@ -16,7 +16,7 @@ from vitrina.errors import VitrinaError
 from vitrina.evaluate import psnr
 from vitrina.player import PlayerScene, RenderConfig, cameras_from_json, dequantize_level, orbit_cameras
 from vitrina.render import render_rays
-from vitrina.train.checkpoint import save_field
+from vitrina.checkpoint import save_field
 
 BG = (1.0, 1.0, 1.0)
 EXACT = RenderConfig(early_stop=1e-3, lod=False)  # the reference renderer's termination, one level

@@ -17,6 +17,7 @@ from vitrina import datasets
 from vitrina.datasets import BACKGROUND, PRODUCT, STAND, Scene, select_views, write_scene
 from vitrina.segment import SegmentConfig, SegmentError, class_ious, dataset_labels, save, segment
 from vitrina.cli import main
+from vitrina.errors import VitrinaError
 
 AUTOMATIC = SegmentConfig(use_dataset_masks=False)
 
@@ -77,7 +78,7 @@ def test_dtu_product_iou_against_its_masks(data_dir):
 def test_lego_from_rgb_alone(data_dir):
     """Blender RGBA composited on white: the alpha never reaches the segmentation (the same masks from
     the files and from an alpha-free RGB copy), yet the product matches it."""
-    from vitrina.capture import triangulate_known_poses
+    from vitrina.sfm import triangulate_known_poses
 
     files = datasets.load(data_dir / "blender_lego_400").split("train").subset(np.arange(0, 100, 10))
     files = triangulate_known_poses(files)  # once, so that both runs see the same points
@@ -203,7 +204,7 @@ def test_save_to_a_new_scene_and_refusals(bottle, tmp_path):
     written = datasets.load(out)
     assert len(written) == 2 and written.format == "vitrina"
     np.testing.assert_array_equal(written.load_mask(1), seg.labels[1])
-    with pytest.raises(SegmentError, match="exists"):
+    with pytest.raises(VitrinaError, match="exists"):
         save(scene, seg, tmp_path / "two")
     with pytest.raises(SegmentError, match="give -o OUT"):
         save(scene, seg)  # an in-memory scene has no transforms.json

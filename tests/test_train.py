@@ -49,7 +49,7 @@ def _trainer(scene, **overrides):
 
 def test_initialisation_from_dense_points_lowers_the_first_loss(data_dir):
     """The paper's claim on real data: loss at step 0 < 0.05 with initialisation vs 0.12-0.15 without."""
-    from vitrina.capture import triangulate_known_poses
+    from vitrina.sfm import triangulate_known_poses
     from vitrina.datasets import load
 
     scene = load(data_dir / "blender_lego_400")
@@ -90,13 +90,13 @@ def test_loss_phases_and_learning_rate_schedule(small_scene):
     # the anneal: over the last 20 % of the budget, exponentially down to a tenth
     assert trainer.learning_rate(0.9) == pytest.approx(0.1 * 0.9 ** 2 * 0.1 ** 0.5)
     assert trainer.learning_rate(0.999) == pytest.approx(0.1 * 0.9 ** 2 * 0.1 ** 0.995)
-    trainer._train_step(trainer.learning_rate(0.5), 0.5)
+    trainer.train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
     assert lrs[id(trainer.field.density)] == pytest.approx(1.5 * 0.9)  # density moves 15x faster
     assert lrs[id(trainer.field.colour)] == pytest.approx(0.1 * 0.9)
     # view-dependent colour moves at a quarter of the rate; an environment map keeps lr
     trainer = _trainer(small_scene, init_from_points=False, background="envmap", field=GridFieldConfig(sh_degree=1))
-    trainer._train_step(trainer.learning_rate(0.5), 0.5)
+    trainer.train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
     assert lrs[id(trainer.field.colour)] == pytest.approx(0.025 * 0.9)
     assert lrs[id(trainer.field.density)] == pytest.approx(1.5 * 0.9)
@@ -129,7 +129,7 @@ def test_growth_carries_the_optimiser_moments(small_scene):
     """A stage change keeps Adam's state (resampled like the grid), not a fresh optimiser."""
     trainer = _trainer(small_scene, occupancy_warmup=10 ** 6)
     for _ in range(5):
-        trainer._train_step(0.05)
+        trainer.train_step(0.05)
     old = trainer.optimizer.state[trainer.field.density]["exp_avg_sq"].clone()
     trainer.grow(48 * 2 - 1)  # same box, every old vertex is a new one: the moments survive exactly
     new = trainer.optimizer.state[trainer.field.density]["exp_avg_sq"]
@@ -147,7 +147,7 @@ def test_sparse_growth_allocates_near_the_surface_and_keeps_the_image(small_scen
 
     trainer = _trainer(small_scene, occupancy_warmup=60, occupancy_every=20)
     for _ in range(80):
-        trainer._train_step(0.05)
+        trainer.train_step(0.05)
     dense = copy.deepcopy(trainer)  # (two trainers would differ: open3d's Poisson is not deterministic)
     dense.config.sparse = False
     occupied = trainer.occupancy.fraction
@@ -158,7 +158,7 @@ def test_sparse_growth_allocates_near_the_surface_and_keeps_the_image(small_scen
     assert occupied < allocated < 0.6, (allocated, occupied)  # the occupied cells and a margin
     assert psnr(trainer.render_frame(0), dense.render_frame(0)) > 60.0
     for _ in range(10):
-        record = trainer._train_step(0.05)
+        record = trainer.train_step(0.05)
     assert np.isfinite(record["loss"]) and trainer.field.sparse
     assert torch.all(trainer.optimizer.state[trainer.field.density]["exp_avg"][0] == 0)
 

@@ -25,14 +25,14 @@ def test_parse_views():
 
 def test_interrupt_saves_and_resume_finishes(data_dir, tmp_path, monkeypatch):
     data, run = data_dir / "dnerf_lego_tiny", tmp_path / "run"
-    original = Trainer._train_step
+    original = Trainer.train_step
 
     def interrupt_at_35(self, *args):
         if self.step == 35:
             raise KeyboardInterrupt
         return original(self, *args)
 
-    monkeypatch.setattr(Trainer, "_train_step", interrupt_at_35)
+    monkeypatch.setattr(Trainer, "train_step", interrupt_at_35)
     with pytest.raises(VitrinaError, match="--resume"):
         train_run(data, run, TrainConfig(**SMALL), train_views="0:50:5", log=lambda *_: None)
     saved = json.loads((run / "config.json").read_text())
@@ -41,7 +41,7 @@ def test_interrupt_saves_and_resume_finishes(data_dir, tmp_path, monkeypatch):
     assert torch.load(run / "checkpoints" / "trainer.pt", weights_only=False)["step"] == 35
     # grown at step 30 with occupancy known: the checkpoint (and so the resume) holds a sparse grid
     assert torch.load(run / "checkpoints" / "field.pt", weights_only=True)["index"] is not None
-    monkeypatch.setattr(Trainer, "_train_step", original)
+    monkeypatch.setattr(Trainer, "train_step", original)
     with pytest.raises(VitrinaError, match="exists"):
         train_run(data, run, TrainConfig(**SMALL), log=lambda *_: None)
     summary = train_run(data, run, TrainConfig(**SMALL), resume=True, log=lambda *_: None)

@@ -25,6 +25,7 @@ VERBS = {
     "eval": "PSNR / SSIM / LPIPS and timings of a run or asset on held-out views",
     "run": "the whole chain: process -> segment -> train -> bake -> report",
     "demo": "the whole chain on the built-in synthetic product scene, then the viewer",
+    "batch": "a catalogue of products, each the whole chain, as tasks on Ray (local or a cluster)",
     "info": "what a dataset holds: format, splits, resolution, intrinsics, extras",
 }
 
@@ -108,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-time-loss", action="store_true", help="--dynamic: without L_time (ablation)")
     train.add_argument("--image-scale", type=float, default=1.0,
                        help="--dynamic: resize images on load, e.g. 0.5 for D-NeRF's 800 px (default 1)")
+    train.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                       help="any other training setting (vitrina/train/config.py), e.g. --set lr=0.2 "
+                            "--set field.sh_degree=1 --set resolution_schedule=[[0,64],[0.5,128]]; repeatable")
 
     ev = verbs.choices["eval"]
     ev.epilog = "example:\n  vitrina eval run/ --data ../shared/data/blender_lego_400 --split test --every 8 -o eval/"
@@ -123,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     _view_parser(verbs)
     _publish_parser(verbs)
     _chain_export_parsers(verbs)
+    _batch_parser(verbs)
     return parser
 
 
@@ -146,12 +151,14 @@ def cmd_train(args) -> int:
                                              ("--image-scale", args.image_scale != 1.0)) if given]
     if only_dynamic:
         raise VitrinaError(f"{', '.join(only_dynamic)}: only with --dynamic (a clip with per-frame times)")
+    from vitrina.configs import override
     from vitrina.fields.grid import GridFieldConfig
     from vitrina.train import TrainConfig
     from vitrina.train.run import train_run
 
     config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box, ndc=not args.no_ndc,
                          field=GridFieldConfig(sh_degree=args.sh_degree), **_prior_switches(args.priors))
+    config = override(config, args.set)
     summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
                         args.overwrite, args.checkpoint_every, log=_progress_line)
     print(json.dumps({"run": str(args.out)} | summary))
@@ -184,8 +191,10 @@ def _parse_box(text: str, flag: str) -> tuple:
 
 
 def _train_dynamic(args) -> int:
+    from vitrina.configs import override
     from vitrina.fields.grid import GridFieldConfig
-    from vitrina.train.dynamic import DynamicTrainConfig, train_dynamic_run
+    from vitrina.train.dynamic import DynamicTrainConfig
+    from vitrina.train.run import train_run
 
     region = "scene" if args.deform_everywhere else ("box" if args.dynamic_box else "auto")
     config = DynamicTrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box,
@@ -193,19 +202,19 @@ def _train_dynamic(args) -> int:
                                 region_box=_parse_box(args.dynamic_box, "--dynamic-box") if args.dynamic_box else None,
                                 time_weight=0.0 if args.no_time_loss else DynamicTrainConfig.time_weight,
                                 image_scale=args.image_scale, matte=args.matte)
-    summary = train_dynamic_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
-                                args.overwrite, args.checkpoint_every, log=_progress_line)
+    config = override(config, args.set)
+    summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
+                        args.overwrite, args.checkpoint_every, log=_progress_line)
     print(json.dumps({"run": str(args.out)} | summary))
     return 0
 
 
 def cmd_eval(args) -> int:
     from vitrina.compose import eval_composition, is_composition
-    from vitrina.train.dynamic import eval_dynamic_run, is_dynamic_run
     from vitrina.train.run import eval_run
 
     _check_output(args.out, args.overwrite, (), [args.run, args.data])
-    evaluate = eval_composition if is_composition(args.run) else eval_dynamic_run if is_dynamic_run(args.run) else eval_run
+    evaluate = eval_composition if is_composition(args.run) else eval_run
     result = evaluate(args.run, args.data, args.split, args.every, args.out)
     print(json.dumps(result))
     return 0
@@ -443,7 +452,7 @@ def cmd_bake(args) -> int:
     config.view_dependent = not args.diffuse_only
     from vitrina.bake.dynamic import bake_composition, bake_dynamic_run
     from vitrina.compose import is_composition
-    from vitrina.train.dynamic import is_dynamic_run
+    from vitrina.runs import is_dynamic_run
 
     # a dynamic run: its static part + the product; a composition: the static run + the placed product
     bake_any = (bake_composition if is_composition(args.run) else bake_dynamic_run if is_dynamic_run(args.run)
@@ -502,13 +511,14 @@ def _check_output(out: Path, overwrite: bool, file_suffixes: tuple[str, ...], in
 def _render_fields(args) -> int:
     """``vitrina render RUN|COMPOSITION --data DATA``: the fields themselves, each frame at its time."""
     from vitrina.compose import eval_composition, is_composition
-    from vitrina.train.dynamic import eval_dynamic_run, is_dynamic_run
+    from vitrina.runs import is_dynamic_run
+    from vitrina.train.run import eval_run
 
     if args.data is None or not (is_composition(args.asset) or is_dynamic_run(args.asset)):
         raise VitrinaError(f"{args.asset}: a folder renders only as a dynamic run or a composition, with --data; "
                            "for an asset give the .vitrina file")
     _check_output(args.out, args.overwrite, (), [args.asset, args.data])
-    render = eval_composition if is_composition(args.asset) else eval_dynamic_run
+    render = eval_composition if is_composition(args.asset) else eval_run
     result = render(args.asset, args.data, args.split, args.every, args.out)
     print(json.dumps(result) if args.json else f"{args.out}: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f}")
     return 0
@@ -592,12 +602,14 @@ def _chain_export_parsers(verbs) -> None:
     export.epilog = ("examples:\n  vitrina export scene.vitrina -o scene.glb --faces 100000\n"
                      "  vitrina export run/ --format ply -o points.ply\n"
                      "  vitrina export scene.vitrina --format splat -o product.ply --max-splats 500000\n"
+                     "  vitrina export scene.vitrina -o product.spz\n"
                      "GLB and splats are +Y up (glTF, splat viewers), one scene unit = 1 m; a point PLY stays in\n"
                      "vitrina's +Z-up frame.")
     export.add_argument("source", type=Path, help="a .vitrina asset or a run folder")
-    export.add_argument("-o", "--out", type=Path, required=True, help="the .glb or .ply file to write")
-    export.add_argument("--format", choices=["glb", "ply", "splat"],
-                        help="default: from the file name; splat: 3D Gaussian splats as the standard 3DGS PLY")
+    export.add_argument("-o", "--out", type=Path, required=True, help="the .glb, .ply or .spz file to write")
+    export.add_argument("--format", choices=["glb", "ply", "splat", "spz"],
+                        help="default: from the file name; splat: 3D Gaussian splats as the standard 3DGS PLY; "
+                             "spz: the same splats in Niantic's compressed .spz")
     export.add_argument("--faces", type=int, default=200_000, help="GLB: triangles after simplification (default 200000)")
     export.add_argument("--surface", type=float, default=0.5,
                         help="iso-level as a share of solid matter's density (default 0.5: half-maximum)")
@@ -663,7 +675,7 @@ def cmd_export(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
-    if fmt == "splat":
+    if fmt in ("splat", "spz"):
         reduced = f" ({summary['reduced']})" if summary["reduced"] else ""
         print(f"{args.out}: {summary['splats']} splats{reduced}, SH degree {summary['sh_degree']}, "
               f"{summary['bytes'] / 2 ** 20:.1f} MiB, {summary['seconds']:.0f} s")
@@ -674,10 +686,51 @@ def cmd_export(args) -> int:
     return 0
 
 
+def _batch_parser(verbs) -> None:
+    batch = verbs.choices["batch"]
+    batch.epilog = ("examples:\n  vitrina batch shoots/ -o out/                  # then open out/catalogue.html\n"
+                    "  vitrina batch catalogue.csv -o /shared/out --address auto --cpus-per-product 4\n"
+                    "catalogue: a folder of product folders (photos, or one video) and videos, or a CSV of\n"
+                    "name,source[,preset,budget_minutes]; run it again to continue (finished products are skipped)")
+    batch.add_argument("catalogue", type=Path, help="a folder of product folders, or a CSV")
+    batch.add_argument("-o", "--out", type=Path, required=True,
+                       help="batch folder: catalogue.html, catalogue.json, products/<name>/")
+    batch.add_argument("--address", help="a Ray cluster: auto (this node's) or ray://HOST:PORT "
+                                         "(default: a local Ray instance on this machine's cores)")
+    batch.add_argument("--cpus-per-product", type=int, default=1,
+                       help="CPUs (and torch / numba threads) of each product's task (default 1)")
+    batch.add_argument("--preset", choices=["pc", "pico4", "quest2"],
+                       help="every product's asset preset (a CSV row's own wins; default pico4)")
+    batch.add_argument("--budget-minutes", type=float,
+                       help="training budget per product (a CSV row's own wins; default 10)")
+    batch.add_argument("--max-retries", type=int, default=2, help="reruns of a product whose worker died (default 2)")
+    batch.add_argument("--force", action="store_true", help="redo every stage of every product")
+    batch.add_argument("--json", action="store_true", help="print catalogue.json")
+    batch.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # test size: the tiny demo's chain
+
+
+def cmd_batch(args) -> int:
+    from vitrina.batch import BatchConfig, run_catalogue
+    from vitrina.pipeline import tiny_demo_config
+
+    config = BatchConfig(address=args.address, cpus_per_product=args.cpus_per_product, preset=args.preset,
+                         budget_minutes=args.budget_minutes, max_retries=args.max_retries, force=args.force,
+                         run=tiny_demo_config().run if args.tiny else None)
+    summary = run_catalogue(args.catalogue, args.out, config)
+    failed = [row for row in summary["products"] if row["status"] != "done"]
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        first = f"; {failed[0]['name']}: {failed[0]['reason']}" if failed else ""
+        print(f"{args.out}: {summary['counts']['done']} of {len(summary['products'])} products done, "
+              f"{len(failed)} failed{first}; catalogue {args.out / 'catalogue.html'}")
+    return 1 if failed else 0
+
+
 COMMANDS = {"info": cmd_info, "process": cmd_process, "segment": cmd_segment, "train": cmd_train,
             "compose": cmd_compose, "bake": cmd_bake, "render": cmd_render, "view": cmd_view, "export": cmd_export,
             "publish": cmd_publish,
-            "eval": cmd_eval, "run": cmd_run, "demo": cmd_demo}
+            "eval": cmd_eval, "run": cmd_run, "demo": cmd_demo, "batch": cmd_batch}
 assert set(COMMANDS) == set(VERBS)
 
 

@@ -101,3 +101,10 @@ def image_size(path: Path, what: str = "image") -> tuple[int, int]:
         has_exif = im.format != "PNG" or "exif" in im.info
         orientation = im.getexif().get(0x0112, 1) if has_exif else 1
     return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
+
+
+def to_rgb8(image: np.ndarray) -> np.ndarray:
+    """float ``(H, W, 3|4)`` in [0, 1] -> uint8 RGB; transparency becomes white (a studio backdrop)."""
+    if image.shape[-1] == 4:
+        image = image[..., :3] * image[..., 3:] + (1.0 - image[..., 3:])
+    return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)

@@ -190,6 +190,8 @@ def _is_vitrina_file(path: Path) -> bool:
         return head[:4] == b"glTF" and b'"generator":"vitrina' in head.replace(b" ", b"")
     if suffix == ".ply":
         return head.startswith(b"ply") and b"comment vitrina" in head.split(b"end_header")[0]
+    if suffix == ".spz":  # gzip with vitrina's signature as the header's comment (FLG.FCOMMENT)
+        return head[:4] == b"\x1f\x8b\x08\x10" and head[10:10 + len(SIGNATURE)] == SIGNATURE.encode()
     if suffix == ".mp4":
         return SIGNATURE.encode() in head or SIGNATURE.encode() in tail
     return False

@@ -8,7 +8,7 @@ Each stage writes into the output folder and records itself in ``OUT/pipeline.js
 finishes; a rerun skips finished stages (``force`` redoes them all) and resumes an interrupted
 training from its last checkpoint. The stages call the parts' own entry points
 (:func:`vitrina.capture.process`, :func:`vitrina.train.run.train_run`, :func:`vitrina.bake.bake_run`,
-:func:`vitrina.evaluate.report.build_report`); the demo adds the dynamic product clip's stages. Any failure becomes one :class:`StageError` line naming the stage;
+:func:`vitrina.report.build_report`); the demo adds the dynamic product clip's stages. Any failure becomes one :class:`StageError` line naming the stage;
 the full trace goes to ``OUT/pipeline.log``.
 
 Output folder: ``photos/`` (demo), ``scene/``, ``run/``, ``asset.vitrina`` (the chosen preset),
@@ -31,7 +31,7 @@ import numpy as np
 from vitrina.bake import PRESETS, bake_run, preset
 from vitrina.capture import CaptureConfig, process
 from vitrina.errors import VitrinaError
-from vitrina.evaluate.report import ReportConfig, build_report
+from vitrina.report import ReportConfig, build_report
 from vitrina.outputs import atomic_text, check_writable, folder_kind, make_folder
 from vitrina.synth import SynthConfig
 from vitrina.train import TrainConfig
@@ -296,10 +296,11 @@ def _dynamic_stages(config: DemoConfig) -> list[Stage]:
         return {"frames": config.clip_frames}
 
     def dynamic(chain: Chain) -> dict:
-        from vitrina.train.dynamic import DynamicTrainConfig, train_dynamic_run
+        from vitrina.train.dynamic import DynamicTrainConfig
+        from vitrina.train.run import train_run
 
         cfg = DynamicTrainConfig(budget_minutes=config.dynamic_budget_minutes, matte=True)  # only its product is composed
-        return train_dynamic_run(chain.out / "clip", chain.out / "dynamic_run", cfg, overwrite=True,
+        return train_run(chain.out / "clip", chain.out / "dynamic_run", cfg, overwrite=True,
                                  log=chain.log.message)
 
     def compose(chain: Chain) -> dict:
@@ -328,7 +329,7 @@ def _demo_markers(chain: Chain, synth: SynthConfig) -> dict:
     frame; the static scene in the SfM frame of ``process``, so the corners are carried there by the
     similarity that aligns the synthetic cameras with the SfM cameras (exact ground truth: the demo
     knows where it put the stand)."""
-    from vitrina.capture import pose_errors
+    from vitrina.sfm import pose_errors
     from vitrina.datasets import load
     from vitrina.synth import capture_cameras, stand_markers
 

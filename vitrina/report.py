@@ -107,7 +107,7 @@ def environment(run_dir: Path):
     import torch
 
     from vitrina.fields.background import EnvironmentMap
-    from vitrina.train.checkpoint import load_field
+    from vitrina.checkpoint import load_field
 
     logits = load_field(run_dir)[2].get("envmap")
     if logits is None:

@@ -46,13 +46,15 @@ def bake_run(run: Path, out: Path, config: BakeConfig, log=print) -> dict:
     """Bake the field of a run folder (or a ``field.pt``) into ``out``; returns the bake report with
     the file's size."""
     from vitrina.asset import write_asset
-    from vitrina.train.checkpoint import load_field
+    from vitrina.runs import CheckpointMeta
+    from vitrina.checkpoint import load_field
 
     field, occupancy, extra = load_field(run, world_space="be baked")
     note_view_dependent(field, log, kept=config.view_dependent)
     cameras = training_cameras(run, log)
     start = time.perf_counter()
-    result = bake(field, config, occupancy, background=asset_background(extra, log), log=log, cameras=cameras)
+    result = bake(field, config, occupancy, background=asset_background(CheckpointMeta.from_extra(extra), log),
+                  log=log, cameras=cameras)
     write_asset(out, result.asset)
     report = dict(result.report)
     report.update(path=str(out), bytes=Path(out).stat().st_size, seconds=round(time.perf_counter() - start, 2))

@@ -24,6 +24,7 @@ from vitrina.player import PlayerScene, RenderConfig, SparseLevel, orbit_cameras
 from vitrina.quantize import VIEW_COEFFICIENTS, quantize_density, quantize_rgb, quantize_view
 from vitrina.render import OccupancyGrid, render_rays
 from vitrina.render.fused import render_rays_fused
+from vitrina.runs import CheckpointMeta
 
 # a sampled voxel's peak bytes: the raw level (float32 rgba, or + 9 view coefficients), its pruned copy,
 # the quantized one and the check renders' decode
@@ -31,20 +32,20 @@ BAKED_VOXEL_BYTES = {False: 3 * 4 * 4, True: 3 * 13 * 4}
 MAX_HALVINGS = 12  # of the pruning threshold (a factor of 4096) before pruning is given up
 
 
-def asset_background(extra: dict, log=print) -> tuple[float, float, float]:
-    """The constant background an asset stores for a run's checkpoint ``extra``. An environment map is
-    not baked: its mean over the training rays stands in for it (said in the log). Measured on DTU-20
-    (a dark room, its scene background white), in the object masks: asset 21.24 dB on white vs 22.59 on
-    that mean, the field with its map 23.98."""
-    seen = extra.get("background_seen")
-    if extra.get("envmap") is not None:
+def asset_background(meta: CheckpointMeta, log=print) -> tuple[float, float, float]:
+    """The constant background an asset stores for a run's checkpoint metadata. An environment map is
+    not baked: its mean over the training rays stands in for it (said in the log; docs/benchmarks.md,
+    "View-dependent assets")."""
+    seen = meta.background_seen
+    if meta.envmap is not None:
         if seen is not None:
             colour = tuple(round(float(v), 3) for v in np.asarray(seen).reshape(3))
             log(f"  note: the run's environment map is baked as one colour, its mean over the training views' rays "
                 f"{list(colour)}")
             return tuple(float(v) for v in np.asarray(seen).reshape(3))
         log("  note: the run's environment map is not baked; the asset shows its constant background colour")
-    return tuple(float(v) for v in np.asarray(extra.get("background", (1.0, 1.0, 1.0))).reshape(3))
+    colour = meta.background if meta.background is not None else (1.0, 1.0, 1.0)
+    return tuple(float(v) for v in np.asarray(colour).reshape(3))
 
 
 def note_view_dependent(grid, log=print, kept: bool = True) -> None:

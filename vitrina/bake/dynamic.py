@@ -17,6 +17,7 @@ import torch
 from vitrina.asset import Deformation, DynamicObject
 from vitrina.bake.bake import asset_background, bake, note_view_dependent
 from vitrina.bake.config import BakeConfig
+from vitrina.errors import VitrinaError
 from vitrina.fields.deformation import DeformedField
 from vitrina.fields.grid import GridField
 
@@ -120,12 +121,15 @@ def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, bac
 
 
 def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 16, log=print) -> dict:
+    from vitrina import runs
     from vitrina.asset import write_asset
-    from vitrina.train.dynamic import load_dynamic
 
-    placed, extra = load_dynamic(run)
+    folder = runs.open(run)
+    if not isinstance(folder, runs.DynamicRun):
+        raise VitrinaError(f"{run} holds a static field; train it with --dynamic")
+    placed, meta = folder.placed()
     note_view_dependent(placed.field.canonical, log, kept=False)
-    asset, report = bake_dynamic(placed.field, config, placed.occupancy, asset_background(extra, log), keyframes, log=log)
+    asset, report = bake_dynamic(placed.field, config, placed.occupancy, asset_background(meta, log), keyframes, log=log)
     write_asset(out, asset)
     report = dict(report)
     report.update(path=str(out), bytes=Path(out).stat().st_size)
@@ -138,10 +142,10 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int =
     from vitrina.asset import write_asset
     from vitrina.compose.composition import load_composition
 
-    (static, dynamic), extra, _, _, blend = load_composition(path)
+    (static, dynamic), meta, _, _, blend = load_composition(path)
     if blend is not None:
         log(f"  note: the asset composites densities additively; the composition's fixed blend {blend} is not baked")
-    background = asset_background(extra, log)
+    background = asset_background(meta, log)
     for grid in (static.field, dynamic.field.canonical):
         note_view_dependent(grid, log, kept=False)
     log("  static scene")

@@ -14,8 +14,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from vitrina.errors import VitrinaError
-from vitrina.images import read_image
+from vitrina.errors import CaptureError, VitrinaError
+from vitrina.images import read_image, to_rgb8
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png"}
 VIDEO_SUFFIXES = {".mp4", ".mov", ".m4v"}
@@ -23,10 +23,6 @@ VIDEO_SUFFIXES = {".mp4", ".mov", ".m4v"}
 CLIP_LOW, CLIP_HIGH = 3, 252
 
 Log = Callable[[str], None]
-
-
-class CaptureError(VitrinaError):
-    """A capture cannot become a scene. The message is one line that says what to do."""
 
 
 @dataclass
@@ -71,13 +67,6 @@ def measure(rgb: np.ndarray, check_size: int) -> tuple[float, float]:
     sharpness = float(cv2.Laplacian(grey, cv2.CV_64F).var())
     clipped = float(np.mean((grey <= CLIP_LOW) | (grey >= CLIP_HIGH)))
     return sharpness, clipped
-
-
-def to_rgb8(image: np.ndarray) -> np.ndarray:
-    """float ``(H, W, 3|4)`` in [0, 1] -> uint8 RGB; transparency becomes white (a studio backdrop)."""
-    if image.shape[-1] == 4:
-        image = image[..., :3] * image[..., 3:] + (1.0 - image[..., 3:])
-    return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def _save_working_copy(rgb: np.ndarray, path: Path, sfm_max_size: int) -> None:

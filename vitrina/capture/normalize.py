@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vitrina.cameras import Cameras
-from vitrina.capture.sfm import SparseModel
+from vitrina.sfm.reconstruct import SparseModel
 from vitrina.datasets.scene import Scene, focus_point
 
 MIN_POINTS_PER_CAMERA = 5  # fewer visible points give no usable depth for that camera's look-at point

@@ -18,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vitrina.capture import intake, sfm
-from vitrina.capture.depth import sparse_depth
-from vitrina.capture.intake import CaptureError, Log, Shot
+from vitrina.capture import intake
+from vitrina.sfm import reconstruct as sfm
+from vitrina.sfm.depth import sparse_depth
+from vitrina.capture.intake import Log, Shot
+from vitrina.errors import CaptureError
 from vitrina.capture.normalize import compute_normalization, normalize_scene
 from vitrina.datasets.transforms import jsonable, replace_dir, write_scene
 from vitrina.outputs import check_folder

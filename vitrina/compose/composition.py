@@ -22,11 +22,11 @@ import torch
 
 from vitrina.compose.align import Similarity, fit_similarity, reprojection_error, triangulate
 from vitrina.datasets import Scene, load
+from vitrina import runs
 from vitrina.errors import VitrinaError
+from vitrina.runs import CheckpointMeta, is_dynamic_run
 from vitrina.outputs import atomic_text, check_folder, make_folder
 from vitrina.render.joint import PlacedField, render_image_joint
-from vitrina.train.checkpoint import load_field
-from vitrina.train.dynamic import background_of, is_dynamic_run, load_dynamic
 from vitrina.train.run import evaluate_frames
 
 SPEC = "composition.json"
@@ -123,31 +123,33 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
     return report
 
 
-def load_composition(path: Path) -> tuple[list[PlacedField], dict, float, float, float | None]:
-    """``(placed fields [static, dynamic], the static run's checkpoint extra (its background: see
-    :func:`~vitrina.train.dynamic.background_of`), ray step, early stop, blend)`` of a composition."""
+def load_composition(path: Path) -> tuple[list[PlacedField], CheckpointMeta, float, float, float | None]:
+    """``(placed fields [static, dynamic], the static run's checkpoint metadata (its background), ray
+    step, early stop, blend)`` of a composition."""
     path = Path(path)
     try:
         spec = json.loads((path / SPEC).read_text())
     except FileNotFoundError:
         raise VitrinaError(f"{path} is not a composition (no {SPEC}); make one with vitrina compose") from None
-    field, occupancy, extra = load_field(Path(spec["static_run"]), world_space="be composed")
-    dynamic, _ = load_dynamic(Path(spec["dynamic_run"]))
+    field, occupancy, meta = runs.StaticRun(Path(spec["static_run"]), {}).field(world_space="be composed")
+    dynamic_run = runs.open(Path(spec["dynamic_run"]))
+    if not isinstance(dynamic_run, runs.DynamicRun):
+        raise VitrinaError(f"{spec['dynamic_run']} is not a dynamic run (train it with --dynamic)")
+    dynamic, _ = dynamic_run.placed()
     dynamic.field.only_region = True
     sim = Similarity.from_dict(spec["similarity"])
     dynamic.scale = sim.scale
     dynamic.rotation = torch.as_tensor(sim.rotation, dtype=torch.float32)
     dynamic.translation = torch.as_tensor(sim.translation, dtype=torch.float32)
-    step_ratio = extra.get("step_ratio", 0.5)
     # the finer of the two grids, in world units, sets the step
-    step = step_ratio * min(field.voxel_size, sim.scale * dynamic.field.canonical.voxel_size)
-    return [PlacedField(field, occupancy), dynamic], extra, step, extra.get("early_stop", 1e-3), spec["blend"]
+    step = meta.step_ratio * min(field.voxel_size, sim.scale * dynamic.field.canonical.voxel_size)
+    return [PlacedField(field, occupancy), dynamic], meta, step, meta.early_stop, spec["blend"]
 
 
 def composition_renderer(path: Path, blend: float | None = None):
     """``(cameras, i, time) -> rgb (H, W, 3)``; ``blend`` overrides the composition's own."""
-    objects, extra, step, early_stop, own_blend = load_composition(path)
-    background = background_of(extra)
+    objects, meta, step, early_stop, own_blend = load_composition(path)
+    background = meta.background_model()
     blend = own_blend if blend is None else blend
     return lambda cameras, i, time: render_image_joint(objects, cameras, i, time, step, background, early_stop,
                                                        blend)["rgb"]

@@ -12,7 +12,7 @@ from vitrina.datasets.checks import check_cameras
 from vitrina.errors import DatasetError
 from vitrina.images import read_image, read_raw
 
-# Semantic label values of vitrina's own masks (DESIGN.md, Formats).
+# Semantic label values of vitrina's own masks (docs/architecture.md, "Run folders and files").
 BACKGROUND, STAND, PRODUCT = 0, 1, 2
 SEMANTIC_CLASSES = {BACKGROUND: "background", STAND: "stand", PRODUCT: "product"}
 

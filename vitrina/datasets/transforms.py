@@ -317,7 +317,7 @@ def decode_blender_depth(raw: np.ndarray, cameras: Cameras, i: int) -> np.ndarra
 # ---- writing vitrina's scene/ ------------------------------------------------------------------
 
 def write_scene(scene: Scene, out_dir: Path, overwrite: bool = False) -> Path:
-    """Write ``scene`` as vitrina's ``scene/`` layout (DESIGN.md, Formats) and return its path.
+    """Write ``scene`` as vitrina's ``scene/`` layout (docs/architecture.md, "Run folders and files") and return its path.
 
     Image files are copied byte for byte; in-memory images become 8-bit PNGs, masks 8-bit label PNGs,
     depth 16-bit PNGs in units of ``depth_scale`` (default millimetres). Everything is written to a

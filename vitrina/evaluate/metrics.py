@@ -23,7 +23,7 @@ def ssim(image: np.ndarray, reference: np.ndarray) -> float:
 
 def lpips_available() -> bool:
     """LPIPS needs the `lpips` package and its weights, which depend on torchvision: not installable
-    here (shared/notes/platform.md), so it is reported as unavailable unless it imports."""
+    here (docs/benchmarks.md, "Platform"), so it is reported as unavailable unless it imports."""
     try:
         import lpips  # noqa: F401
     except Exception:

@@ -84,7 +84,7 @@ def volume_from_asset(path: Path, level: int = 0, max_memory: int | None = None)
 @torch.no_grad()
 def volume_from_run(run: Path, chunk: int = 1 << 20, max_memory: int | None = None) -> DensityVolume:
     """The field of a run folder (or a field ``.pt``) sampled at its own grid vertices."""
-    from vitrina.train.checkpoint import load_field
+    from vitrina.checkpoint import load_field
 
     field, _, _ = load_field(run, world_space="be exported")
     r = field.resolution

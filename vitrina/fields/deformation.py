@@ -3,7 +3,7 @@
 F(x, t) = F_canonical(x + Δ(x, t)) (eq. 2 of the paper). Δ is a 3-layer MLP (128 hidden units) over
 positional encodings of x (normalised to the region's box) and t, about 25 k parameters. It is
 evaluated only on samples inside the dynamic region — a coarse boolean grid over the region's box —
-and is zero elsewhere, so static parts of the scene cost nothing (shared/notes/platform.md: an MLP on
+and is zero elsewhere, so static parts of the scene cost nothing (docs/benchmarks.md, "Platform": an MLP on
 every sample dominates a CPU step). A deformation cannot make a light flash, so an optional
 time-dependent gain (per-keyframe RGB, linear in time) scales the colour inside the region.
 """
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from vitrina.fields.grid import GridField
-from vitrina.render.sampling import OccupancyGrid
+from vitrina.fields.occupancy import OccupancyGrid
 
 
 @dataclass

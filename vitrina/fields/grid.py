@@ -1,6 +1,6 @@
 """The static radiance field: an explicit voxel grid of density and colour, trilinearly interpolated.
 
-Chosen by measurement (shared/notes/platform.md): on CPU, a channels-last ``(R^3, C)`` grid read with
+Chosen by measurement (docs/benchmarks.md, "Platform"): on CPU, a channels-last ``(R^3, C)`` grid read with
 one concatenated 8-corner ``index_select`` is 1.4x faster than ``grid_sample`` and its backward is a
 single ``index_add``. Colour is RGB (``sh_degree=0``) or degree-1 spherical harmonics (``sh_degree=1``,
 view-dependent, 4x the colour channels). The grid grows coarse-to-fine with :meth:`GridField.upsample`.

@@ -1,5 +1,5 @@
 """The player's ray marcher: one Numba thread per pixel (``prange``), the fastest CPU renderer measured
-here (shared/notes/platform.md), and the algorithm the WebGL viewer runs per fragment.
+here (docs/benchmarks.md, "Platform"), and the algorithm the WebGL viewer runs per fragment.
 
 Per ray: clip to the scene box; step along ``t = t_near + (n + 1/2) * step`` (n = 0, 1, ...); at
 LOD level k only every 2^k-th n is a sample (so the step doubles per level while staying on one grid);

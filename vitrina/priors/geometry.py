@@ -69,7 +69,7 @@ def build_geometry_prior(points: np.ndarray, colors: np.ndarray | None,
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(config.normal_neighbours))
     try:
         # Poisson needs consistently oriented normals; orienting towards one point broke surfaces
-        # (shared/notes/platform.md)
+        # (docs/benchmarks.md, "Platform")
         cloud.orient_normals_consistent_tangent_plane(config.normal_neighbours)
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             mesh, support = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=config.poisson_depth)

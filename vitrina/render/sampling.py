@@ -1,13 +1,15 @@
 """Where to evaluate a field along rays: clip to the scene box, march in fixed steps, keep only the
 samples inside occupied cells of a coarse occupancy grid, and pack them (no padding per ray).
 
-Empty-space skipping is the single biggest lever on CPU (4-8x, shared/notes/platform.md).
+Empty-space skipping is the single biggest lever on CPU (4-8x, docs/benchmarks.md, "Platform").
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+
+from vitrina.fields.occupancy import OccupancyGrid
 
 
 def ray_box(origins: torch.Tensor, dirs: torch.Tensor, box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -43,35 +45,6 @@ class RaySamples:
     def midpoints(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         t = 0.5 * (self.t_starts + self.t_ends)
         return origins[self.ray_indices] + t[:, None] * dirs[self.ray_indices]
-
-
-class OccupancyGrid:
-    """A boolean ``(G, G, G)`` grid over ``box``: False cells are known empty and never sampled."""
-
-    def __init__(self, box: torch.Tensor, resolution: int = 64, occupied: torch.Tensor | None = None):
-        self.box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
-        self.resolution = resolution
-        self.occupied = (torch.ones((resolution,) * 3, dtype=torch.bool) if occupied is None
-                         else occupied.reshape((resolution,) * 3).bool())
-
-    def cell_centers(self) -> torch.Tensor:
-        """World positions of all cell centres, ``(G^3, 3)`` in x-major order."""
-        g = self.resolution
-        ticks = (torch.arange(g, dtype=torch.float32) + 0.5) / g
-        grid = torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3)
-        return self.box[0] + grid * (self.box[1] - self.box[0])
-
-    def lookup(self, points: torch.Tensor) -> torch.Tensor:
-        """Occupancy at world ``points: (P, 3)`` -> bool ``(P,)``; outside the box is empty."""
-        rel = (points - self.box[0]) / (self.box[1] - self.box[0])
-        inside = ((rel >= 0) & (rel < 1)).all(-1)
-        idx = (rel.clamp(0, 1 - 1e-6) * self.resolution).long()
-        g = self.resolution
-        return inside & self.occupied.view(-1)[(idx[:, 0] * g + idx[:, 1]) * g + idx[:, 2]]
-
-    @property
-    def fraction(self) -> float:
-        return float(self.occupied.float().mean())
 
 
 @torch.no_grad()

@@ -1,4 +1,4 @@
-"""Writing label maps: into the scene they belong to, or as a new ``scene/`` (DESIGN.md, Formats).
+"""Writing label maps: into the scene they belong to, or as a new ``scene/`` (docs/architecture.md, "Run folders and files").
 
 Masks are ``masks/<frame name>.png`` (8-bit labels) referenced by each frame's ``semantic_path``.
 Nothing a user made is overwritten: an existing mask file is replaced only when an earlier

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from vitrina.datasets.scene import BACKGROUND, PRODUCT, STAND, Scene
+from vitrina.errors import CaptureError
 from vitrina.segment import refine
 from vitrina.segment.geometry import Box, Geometry, GeometryConfig, analyse
 from vitrina.segment.masks import SegmentError, dataset_labels, read_user_masks
@@ -126,14 +127,13 @@ def segment(scene: Scene, config: SegmentConfig | None = None, frames=None, user
 def scene_points(scene: Scene, cfg: SegmentConfig, log) -> np.ndarray | None:
     """The scene's sparse points, or SfM points triangulated with its known poses; None when
     triangulation fails (too little texture)."""
-    if scene.points is not None and len(scene.points) >= cfg.min_points:
-        return scene.points
-    from vitrina.capture import CaptureError, triangulate_known_poses
+    from vitrina.sfm import scene_points as points_of
 
-    log(f"triangulating SfM points in {len(scene)} views with the known poses")
+    if scene.points is None or len(scene.points) < cfg.min_points:
+        log(f"triangulating SfM points in {len(scene)} views with the known poses")
     try:
-        return triangulate_known_poses(scene).points
-    except (CaptureError, RuntimeError) as exc:  # pycolmap reports failures as RuntimeError
+        return points_of(scene, min_points=cfg.min_points)[0]
+    except CaptureError as exc:
         log(f"no SfM points ({str(exc).splitlines()[0]}): the product box is the scene box")
         return None
 

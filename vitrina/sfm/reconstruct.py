@@ -13,13 +13,15 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
 
-from vitrina.capture.intake import CaptureError, Log, to_rgb8
 from vitrina.datasets.colmap import read_colmap
 from vitrina.datasets.scene import Scene
+from vitrina.errors import CaptureError
+from vitrina.images import to_rgb8
 from vitrina.interrupts import import_pycolmap
 
 pycolmap = import_pycolmap()  # keeps SIGTERM vitrina's (see vitrina.interrupts)
@@ -85,7 +87,7 @@ def _extraction_options(max_features: int) -> pycolmap.FeatureExtractionOptions:
 
 def reconstruct(image_dir: Path, work_dir: Path, names: list[str], *, camera_model: str = "SIMPLE_RADIAL",
                 single_camera: bool = True, matcher: str = "exhaustive", max_features: int = 8192,
-                seed: int = 0, log: Log = lambda _msg: None,
+                seed: int = 0, log: Callable[[str], None] = lambda _msg: None,
                 timings: dict | None = None) -> tuple[pycolmap.Reconstruction | None, Path]:
     """SIFT + matching + incremental mapping of the images ``names`` in ``image_dir``.
 
@@ -212,12 +214,12 @@ def triangulate_known_poses(scene: Scene, *, max_features: int = 8192, with_dept
     pose and intrinsic held fixed, so the points are in the scene's own world frame and units.
     Returns a copy of ``scene`` with ``points (P, 3)`` and ``point_colors``; ``metadata["sparse"]``
     has counts and the mean reprojection error (px). With ``with_depth``, ``depths (N, H, W)``
-    become the sparse depth of :func:`vitrina.capture.depth.sparse_depth` (replacing any depth the
+    become the sparse depth of :func:`vitrina.sfm.depth.sparse_depth` (replacing any depth the
     scene had), from points with track >= ``min_track`` and error <= ``max_error`` px.
     Images are used as :meth:`Scene.load_image` gives them (RGBA composited on the background).
     Exhaustive matching is quadratic: meant for the 10-50 views of sparse-input benchmarks.
     """
-    from vitrina.capture.depth import sparse_depth  # depth imports this module for SparseModel
+    from vitrina.sfm.depth import sparse_depth  # depth imports this module for SparseModel
 
     cams = scene.cameras
     names = [f"{name}.png" for name in scene.frame_names()]
@@ -277,3 +279,16 @@ def triangulate_known_poses(scene: Scene, *, max_features: int = 8192, with_dept
         out.depth_paths = None
         out.depth_encoding = "mm16"
     return out
+
+
+def scene_points(scene: Scene, frames=None, source: str = "auto", min_points: int = 1):
+    """``(points (P, 3), colours (P, 3) uint8, where)``: the scene's own sparse points (``source``
+    "scene", or "auto" when it has ``min_points``), else SfM points triangulated on ``frames`` (default:
+    all) with the poses held fixed; ``where`` says which. A failed triangulation is a :class:`CaptureError`."""
+    if source == "scene" or (source == "auto" and scene.points is not None and len(scene.points) >= min_points):
+        return scene.points, scene.point_colors, "scene"
+    try:
+        sparse = triangulate_known_poses(scene if frames is None else scene.subset(frames))
+    except RuntimeError as exc:  # pycolmap reports its failures as RuntimeError
+        raise CaptureError(str(exc).strip().splitlines()[0] if str(exc).strip() else "SfM failed") from None
+    return sparse.points, sparse.point_colors, "triangulated"

@@ -1,31 +1,30 @@
-"""A training run on disk (DESIGN.md, Formats: ``run/``):
+"""A training run on disk (``docs/architecture.md``, "Run folders"), static or dynamic alike:
 
-- ``config.json``: the data, the views and every training setting, so a run can be repeated;
+- ``config.json``: the data, the views, every training setting and the "auto" ones as resolved, so a
+  run can be repeated; ``"kind": "dynamic"`` for a clip;
 - ``metrics.jsonl``: one JSON line per logged step (step, time, loss, PSNR, ...);
-- ``checkpoints/field.pt`` (the field, its occupancy and environment map: what ``bake`` and ``eval``
-  read) and ``checkpoints/trainer.pt`` (optimizer and schedule state, for ``--resume``);
-- ``renders/<frame stem>.png`` and ``renders/metrics.json`` for the held-out views.
+- ``checkpoints/field.pt`` + ``checkpoints/trainer.pt``: the checkpoint pair (:mod:`.checkpoint`);
+- ``renders/<frame stem>.png`` and ``renders/metrics.json`` for the held-out views; ``summary.json``.
 """
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
-import torch
 from PIL import Image
 
+from vitrina import runs
+from vitrina.configs import from_dict, to_dict
 from vitrina.datasets import Scene, load
 from vitrina.errors import VitrinaError
 from vitrina.evaluate import lpips_available, psnr, ssim
-from vitrina.fields.background import EnvironmentMap
-from vitrina.fields.grid import GridFieldConfig
-from vitrina.priors import GeometryPriorConfig
-from vitrina.render.views import render_image
 from vitrina.outputs import atomic_file, atomic_text, check_folder, make_folder
-from vitrina.train.checkpoint import load_checkpoint, load_field, save_checkpoint
-from vitrina.train.trainer import TrainConfig, Trainer
+from vitrina.checkpoint import load_checkpoint, save_checkpoint
+from vitrina.train.clips import dynamic_labels, load_dynamic_scene, matte_scene
+from vitrina.train.config import DynamicTrainConfig, TrainConfig
+from vitrina.train.dynamic import DynamicTrainer
+from vitrina.train.trainer import Trainer
 
 
 def parse_views(spec: str | None, n: int) -> np.ndarray | None:
@@ -47,22 +46,9 @@ def parse_views(spec: str | None, n: int) -> np.ndarray | None:
     return np.unique(picked % n)
 
 
-def config_from_dict(d: dict) -> TrainConfig:
-    known = {f.name for f in fields(TrainConfig)}
-    unknown = set(d) - known
-    if unknown:
-        raise VitrinaError(f"unknown training settings: {', '.join(sorted(unknown))}")
-    d = dict(d)
-    if "field" in d:
-        d["field"] = GridFieldConfig(**d["field"])
-    if "prior" in d:
-        d["prior"] = GeometryPriorConfig(**d["prior"])
-    for name in ("resolution_schedule", "ndc_resolution_schedule", "phases"):  # JSON lists back to the tuples of the defaults
-        if name in d:
-            d[name] = tuple(tuple(x) for x in d[name])
-    if d.get("semantic_weights") is not None:
-        d["semantic_weights"] = tuple(d["semantic_weights"])
-    return TrainConfig(**d)
+def config_from_dict(d: dict, dynamic: bool = False) -> TrainConfig:
+    """The training settings of a run's ``config.json`` (``"train"``)."""
+    return from_dict(DynamicTrainConfig if dynamic else TrainConfig, d, "config.json train")
 
 
 def choose_views(scene: Scene, train_views: str | None, holdout_views: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -125,36 +111,59 @@ def interrupted(step: int, saved_step: int | None, resume: str, restart: str) ->
     return VitrinaError(f"interrupted at step {step}; checkpoint {where}; continue with: {resume}")
 
 
+def _load_scene(data: Path, config: TrainConfig, train_views, holdout_views):
+    """``(scene, train frames, held-out frames, config)``: a clip resized and, with ``matte``, matted
+    (the matte's colour then fixed in the returned config)."""
+    from dataclasses import replace
+
+    if not isinstance(config, DynamicTrainConfig):
+        scene = load(data)
+        return (scene, *choose_views(scene, train_views, holdout_views), config)
+    scene = load_dynamic_scene(data, config.image_scale)
+    train, holdout = choose_views(scene, train_views, holdout_views)
+    if config.matte:
+        scene = matte_scene(scene, dynamic_labels(scene, config.dynamic_labels), config.matte_colour, data, train)
+        config = replace(config, matte_colour=tuple(float(c) for c in scene.background), background="constant")
+    return scene, train, holdout, config
+
+
 def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | None = None,
               holdout_views: str | None = None, resume: bool = False, overwrite: bool = False,
               checkpoint_every: int = 500, max_renders: int = 8, log=print) -> dict:
-    """Train on the dataset at ``data`` into the run folder ``out``; returns the run summary."""
-    out = Path(out)
-    saved = open_run(out, data, resume, overwrite)
+    """Train on the dataset at ``data`` into the run folder ``out``; returns the run summary. A
+    :class:`DynamicTrainConfig` trains a clip (``vitrina train --dynamic``)."""
+    out, dynamic = Path(out), isinstance(config, DynamicTrainConfig)
+    flag = " --dynamic" if dynamic else ""
+    saved = open_run(out, data, resume, overwrite, kind_flag=flag)
     if saved is not None:
-        if saved.get("kind") == "dynamic":
-            raise VitrinaError(f"{out} is a dynamic run; resume it with vitrina train --dynamic --resume")
-        data, config = Path(saved["data"]), config_from_dict(saved["train"])
+        if (saved.get("kind") == "dynamic") != dynamic:
+            raise VitrinaError(f"{out} is a {'dynamic' if saved.get('kind') == 'dynamic' else 'static'} run; resume it "
+                               f"{'with' if saved.get('kind') == 'dynamic' else 'without'} --dynamic")
+        data, config = Path(saved["data"]), config_from_dict(saved["train"], dynamic)
         train_views, holdout_views = saved.get("train_views_spec"), saved.get("holdout_views_spec")
-    resume_cmd, restart_cmd = f"vitrina train {data} -o {out} --resume", f"vitrina train {data} -o {out} --overwrite"
-    scene = load(data)
-    train, holdout = choose_views(scene, train_views, holdout_views)
-    if not resume:
-        make_folder(out, "run", replace=True)  # the inputs are good: only now may an old run go
-        (out / "checkpoints").mkdir()
-        atomic_text(out / "config.json", json.dumps({
-            "data": str(Path(data).resolve()), "format": scene.format, "train_views_spec": train_views,
-            "holdout_views_spec": holdout_views, "train_frames": train.tolist(), "holdout_frames": holdout.tolist(),
-            "train": asdict(config)}, indent=2))
-    log(f"{scene.format} scene: {len(train)} training views, {len(holdout)} held out; "
-        f"budget {config.budget_minutes:g} min / {config.max_steps} steps")
-    trainer = Trainer(scene, config, train, log=lambda record: None)
+    resume_cmd = f"vitrina train {data}{flag} -o {out} --resume"
+    restart_cmd = f"vitrina train {data}{flag} -o {out} --overwrite"
+    scene, train, holdout, config = _load_scene(data, config, train_views, holdout_views)
+    if dynamic and config.matte:
+        log(f"matted onto {list(config.matte_colour)}: the product alone, on a constant background")
+    log(f"{scene.format} {'clip' if dynamic else 'scene'}: {len(train)} training {'frames' if dynamic else 'views'}, "
+        f"{len(holdout)} held out; budget {config.budget_minutes:g} min / {config.max_steps} steps")
+    trainer = (DynamicTrainer if dynamic else Trainer)(scene, config, train, log=lambda record: None)
     for note in trainer.notes:
         log(note)
+    if not resume:
+        make_folder(out, "run", replace=True)  # every input read and checked: only now may an old run go
+        (out / "checkpoints").mkdir()
+        atomic_text(out / "config.json", json.dumps({
+            **({"kind": "dynamic"} if dynamic else {}), "data": str(Path(data).resolve()), "format": scene.format,
+            "train_views_spec": train_views, "holdout_views_spec": holdout_views, "train_frames": train.tolist(),
+            "holdout_frames": holdout.tolist(), "train": to_dict(config), "resolved": trainer.resolved}, indent=2))
     saved_step = None
     if resume:
-        field, occupancy, _, state = load_checkpoint(out, restart_cmd)
-        trainer.load_state(field, occupancy, state)
+        field, occupancy, extra, state = load_checkpoint(out, restart_cmd)
+        if dynamic and extra.get("dynamic") is None:
+            raise VitrinaError(f"{out}'s checkpoint holds no deformation field; start again with {restart_cmd}")
+        trainer.load_state(field.densified() if dynamic else field, occupancy, state, extra)
         saved_step = trainer.step
         log(f"resumed at step {trainer.step} ({trainer.elapsed:.0f} s trained)")
 
@@ -173,39 +182,23 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
         except KeyboardInterrupt:
             raise interrupted(trainer.step, saved_step, resume_cmd, restart_cmd) from None
     summary = {"steps": trainer.step, "seconds": round(trainer.elapsed, 1)}
+    if dynamic:
+        summary["parameters"] = trainer.dynamic_field.parameter_count
     if len(holdout):
-        summary |= evaluate_frames(trainer_renderer(trainer), scene, holdout[:max_renders], out / "renders")
+        summary |= evaluate_frames(lambda cameras, i: trainer.render_frame(int(i)), scene, holdout[:max_renders],
+                                   out / "renders")
     atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 
-def save_run_checkpoint(out: Path, trainer: Trainer, extra: dict | None = None) -> int:
-    """The trainer's checkpoint pair in the run folder ``out`` (``extra``: more metadata); its step."""
+def save_run_checkpoint(out: Path, trainer: Trainer) -> int:
+    """The trainer's checkpoint pair in the run folder ``out``; its step."""
     envmap = None if trainer.envmap is None else trainer.envmap.logits.detach().clone()
     seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
     meta = {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
             "background_seen": seen, "step_ratio": trainer.step_ratio, "early_stop": trainer.config.early_stop}
-    return save_checkpoint(out, trainer.field, trainer.occupancy, meta | (extra or {}), trainer.state_dict())
-
-
-def trainer_renderer(trainer: Trainer):
-    return lambda cameras, i: render_image(trainer.field, cameras, i, trainer.sample_step, trainer.occupancy,
-                                           trainer.envmap if trainer.envmap is not None else trainer.background,
-                                           trainer.config.early_stop)["rgb"]
-
-
-def run_renderer(run: Path):
-    """A function ``(cameras, i) -> rgb (H, W, 3)`` rendering the field saved in a run folder."""
-    field, occupancy, extra = load_field(run)
-    background = extra["background"]
-    if extra.get("envmap") is not None:
-        envmap = EnvironmentMap(extra["envmap"].shape[2])
-        with torch.no_grad():
-            envmap.logits.copy_(extra["envmap"])
-        background = envmap
-    step = field.voxel_size * extra.get("step_ratio", 0.5)
-    return lambda cameras, i: render_image(field, cameras, i, step, occupancy, background,
-                                           extra.get("early_stop", 1e-3))["rgb"]
+    return save_checkpoint(out, trainer.field, trainer.occupancy, meta | trainer.model.checkpoint_extra(),
+                           trainer.state_dict())
 
 
 def evaluate_frames(render, scene: Scene, frames, out_dir: Path) -> dict:
@@ -232,14 +225,21 @@ def evaluate_frames(render, scene: Scene, frames, out_dir: Path) -> dict:
 
 
 def eval_run(run: Path, data: Path | None, split: str, every: int, out: Path) -> dict:
-    """``vitrina eval``: render every ``every``-th frame of ``split`` of ``data`` (default: the run's data)."""
-    run = Path(run)
-    if data is None:
-        if not (run / "config.json").exists():
-            raise VitrinaError(f"{run} has no config.json; pass --data")
-        data = Path(json.loads((run / "config.json").read_text())["data"])
-    scene = load(data)
+    """``vitrina eval`` of a run folder, static or dynamic: every ``every``-th frame of ``split`` of
+    ``data`` (default: the run's data), a clip's frames each at its own time."""
+    folder = runs.open(run)
+    if isinstance(folder, runs.Composition):
+        raise VitrinaError(f"{run} is a composition: evaluate it with vitrina eval (vitrina.compose.eval_composition)")
+    data = Path(data) if data is not None else folder.data
+    if isinstance(folder, runs.DynamicRun):
+        train = folder.config["train"]
+        scene = load_dynamic_scene(data, train.get("image_scale", 1.0),
+                                   train.get("matte_colour") if train.get("matte") else None, train.get("dynamic_labels"))
+        render_at = folder.renderer()
+        render = lambda cameras, i: render_at(cameras, i, float(scene.times[i]))  # noqa: E731
+    else:
+        scene = load(data)
+        render = folder.renderer()
     if split not in scene.splits:
         raise VitrinaError(f"no split '{split}' in {data}; it has: {', '.join(scene.splits)}")
-    frames = scene.splits[split][::max(every, 1)]
-    return evaluate_frames(run_renderer(run), scene, frames, out)
+    return evaluate_frames(render, scene, scene.splits[split][::max(every, 1)], out)

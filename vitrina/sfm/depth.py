@@ -1,10 +1,10 @@
-"""Sparse depth per view from SfM points: the depth prior of DESIGN.md's ``depth/`` maps."""
+"""Sparse depth per view from SfM points: a scene's ``depth/`` maps (docs/architecture.md)."""
 from __future__ import annotations
 
 import numpy as np
 
 from vitrina.cameras import Cameras
-from vitrina.capture.sfm import SparseModel
+from vitrina.sfm.reconstruct import SparseModel
 
 
 def sparse_depth(cameras: Cameras, model: SparseModel, min_track: int = 3, max_error: float = 2.0) -> np.ndarray:
