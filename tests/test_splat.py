@@ -3,6 +3,7 @@ maintained splat renderer (Spark on three.js, from npm by tests/splat's lockfile
 headless Chromium) draws it from the player's camera close to the player's own image; a glossy asset's
 view-dependent colour survives as degree-1 spherical harmonics."""
 import base64
+import gzip
 import io
 import json
 import shutil
@@ -61,7 +62,7 @@ def spark_image(browser, splat: Path, cameras, i: int, background) -> tuple[np.n
 
     def answer(route):
         name = route.request.url.removeprefix(ORIGIN).split("?")[0]
-        path = splat if name == "product.ply" else (NPM_DIR / name).resolve()
+        path = splat if name == splat.name else (NPM_DIR / name).resolve()
         if path != splat and not path.is_relative_to(NPM_DIR.resolve()) or not path.is_file():
             return route.fulfill(status=404)
         kind = {".js": "text/javascript", ".html": "text/html"}.get(path.suffix, "application/octet-stream")
@@ -75,7 +76,7 @@ def spark_image(browser, splat: Path, cameras, i: int, background) -> tuple[np.n
     c2w = turn @ cameras.c2w[i]
     camera = {"c2w": c2w.T.ravel().tolist(), "fy": float(cameras.fy[i]), "width": int(cameras.width[i]),
               "height": int(cameras.height[i])}
-    shot = page.evaluate("(args) => window.shot(args)", {"url": "product.ply", "camera": camera,
+    shot = page.evaluate("(args) => window.shot(args)", {"url": splat.name, "camera": camera,
                                                        "background": [float(v) for v in background]})
     page.close()
     assert errors == [], errors
@@ -121,9 +122,14 @@ def test_spark_renders_the_export_as_the_player_draws_the_asset(browser, npm_pac
     cams = orbit_cameras(asset.box, 3, 96, 80)
     out = tmp_path / "glossy.ply"
     export(glossy_asset, out, ExportConfig(format="splat"), log=lambda *_: None)
+    spz = tmp_path / "glossy.spz"
+    export(glossy_asset, spz, ExportConfig(format="spz"), log=lambda *_: None)
+    assert spz.stat().st_size < out.stat().st_size / 5
     scores = []
     for i in (0, 1):
         image, stable = spark_image(browser, out, cams, i, asset.background)
+        if i == 0:  # the .spz of the same splats (quantized) draws the same picture
+            assert psnr(spark_image(browser, spz, cams, i, asset.background)[0], image) >= 35.0
         reference = player.render(cams, i)["rgb"]
         assert stable  # the sort had settled: two frames alike
         assert object_fraction(image, asset.background) > 0.05
@@ -150,6 +156,13 @@ def test_cli_splat_export_and_refusals(glossy_asset, tmp_path, capsys):
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 5 and all(e.startswith("vitrina export: error:") for e in errors), errors
     assert other.read_bytes().startswith(b"ply\nformat ascii")  # not vitrina's: left alone
+    spz = tmp_path / "g.spz"  # the format from the name; --overwrite replaces vitrina's .spz, not another's
+    assert main(["export", str(glossy_asset), "-o", str(spz)]) == 0
+    assert main(["export", str(glossy_asset), "-o", str(spz), "--overwrite"]) == 0
+    foreign = tmp_path / "foreign.spz"
+    foreign.write_bytes(gzip.compress(b"NGSP"))
+    assert main(["export", str(glossy_asset), "-o", str(foreign), "--overwrite"]) == 1
+    assert gzip.decompress(foreign.read_bytes()) == b"NGSP" and "not a file vitrina wrote" in capsys.readouterr().err
 
 
 def test_splat_transform_reads_the_ply_and_writes_sog(npm_packages, glossy_asset, tmp_path):

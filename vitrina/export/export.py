@@ -23,8 +23,9 @@ from vitrina.errors import VitrinaError
 from vitrina.export.volume import DensityVolume, load_volume
 from vitrina.outputs import atomic_file, check_file
 
-FORMATS = ("glb", "ply", "splat")
-SUFFIXES = {"glb": ".glb", "ply": ".ply", "splat": ".ply"}  # splat: the 3DGS PLY (vitrina.export.splat)
+FORMATS = ("glb", "ply", "splat", "spz")
+# splat: the 3DGS PLY, spz: Niantic's compressed splats (vitrina.export.splat)
+SUFFIXES = {"glb": ".glb", "ply": ".ply", "splat": ".ply", "spz": ".spz"}
 SOLID_PERCENTILE = 99.9  # of the samples: the density inside solid matter, robust to a few hot voxels
 Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # row vectors: p @ M.T
 
@@ -124,11 +125,12 @@ def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overw
     source, out = Path(source), Path(out)
     check_file(out, (SUFFIXES[config.format],), overwrite, inputs=[source])
     start = time.perf_counter()
-    if config.format == "splat":
+    if config.format in ("splat", "spz"):
         from vitrina.export.splat import export_splats
 
-        report = export_splats(source, out, config.level, config.min_opacity, config.max_splats, config.max_memory)
-        return {"source": str(source), "out": str(out), "format": "splat", **report, "bytes": out.stat().st_size,
+        report = export_splats(source, out, config.level, config.min_opacity, config.max_splats, config.max_memory,
+                               spz=config.format == "spz")
+        return {"source": str(source), "out": str(out), "format": config.format, **report, "bytes": out.stat().st_size,
                 "seconds": round(time.perf_counter() - start, 2)}
     volume = load_volume(source, config.level, config.max_memory)
     log(f"  {source}: {'x'.join(map(str, volume.sigma.shape))} samples, spacing {volume.spacing.min():.4g}")

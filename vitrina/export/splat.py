@@ -16,6 +16,8 @@ bake), then the faintest splats of the chosen level are dropped until the count 
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -139,37 +141,70 @@ def sh_rest(rgb: np.ndarray, view: np.ndarray) -> np.ndarray:
 def write_splat_ply(out: Path, splats: Splats) -> None:
     from plyfile import PlyData, PlyElement
 
-    from vitrina.export.export import Z_UP_TO_Y_UP
-
-    n = len(splats)
-    rest = 0 if splats.view is None else 9
-    fields = [(name, "f4") for name in ("x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2")]
-    fields += [(f"f_rest_{i}", "f4") for i in range(rest)]
-    fields += [(name, "f4") for name in ("opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2",
-                                         "rot_3")]
-    rows = np.zeros(n, fields)
-    position = splats.positions @ Z_UP_TO_Y_UP.T
-    for k, name in enumerate("xyz"):
-        rows[name] = position[:, k]
-    if rest:
-        for i, column in enumerate(sh_rest(splats.rgb, splats.view).reshape(n, 9).T):  # channel-major, as INRIA's
-            rows[f"f_rest_{i}"] = column
-    dc = (splats.rgb - 0.5) / SH_C0
-    for k in range(3):
-        rows[f"f_dc_{k}"] = dc[:, k]
-    rows["opacity"] = np.log(splats.opacity / (1 - splats.opacity))
-    for k in range(3):
-        rows[f"scale_{k}"] = np.log(splats.sigma)
-    rows["rot_0"] = 1.0  # w: isotropic Gaussians need no turn
+    arrays = splat_arrays(splats)
+    rest = arrays["shN"].transpose(0, 2, 1).reshape(len(splats), -1)  # channel-major, as INRIA's save_ply
+    columns = [("x", arrays["means"][:, 0]), ("y", arrays["means"][:, 1]), ("z", arrays["means"][:, 2])]
+    columns += [(f"n{axis}", 0.0) for axis in "xyz"]
+    columns += [(f"f_dc_{k}", arrays["sh0"][:, k]) for k in range(3)]
+    columns += [(f"f_rest_{i}", rest[:, i]) for i in range(rest.shape[1])]
+    columns += [("opacity", arrays["opacities"])] + [(f"scale_{k}", arrays["scales"][:, k]) for k in range(3)]
+    columns += [(f"rot_{k}", arrays["quats"][:, k]) for k in range(4)]
+    rows = np.zeros(len(splats), [(name, "f4") for name, _ in columns])
+    for name, values in columns:
+        rows[name] = values
     comments = ["vitrina gaussian splats: +Y up (vitrina's +Z up turned (x, y, z) -> (x, z, -y)), 1 unit = 1 m",
                 f"vitrina level {splats.level}, voxel {splats.voxel_size:.6g}, sigma {SCALE_PER_VOXEL} voxel"]
     with atomic_file(out) as tmp:  # the comment is what lets --overwrite replace this file
         PlyData([PlyElement.describe(rows, "vertex")], byte_order="<", comments=comments).write(str(tmp))
 
 
+def splat_arrays(splats: Splats) -> dict:
+    """The file's arrays, in its +Y-up frame: means, log scales, unit quaternions (w first), logit
+    opacities, SH DC (N, 3) and the rest (N, coefficients, 3 channels)."""
+    from vitrina.export.export import Z_UP_TO_Y_UP
+
+    n = len(splats)
+    quats = np.zeros((n, 4), np.float32)
+    quats[:, 0] = 1.0  # isotropic Gaussians need no turn
+    rest = (np.zeros((n, 0, 3)) if splats.view is None else
+            sh_rest(splats.rgb, splats.view).transpose(0, 2, 1))
+    return {"means": (splats.positions @ Z_UP_TO_Y_UP.T).astype(np.float32),
+            "scales": np.repeat(np.log(splats.sigma)[:, None], 3, 1).astype(np.float32), "quats": quats,
+            "opacities": np.log(splats.opacity / (1 - splats.opacity)).astype(np.float32),
+            "sh0": ((splats.rgb - 0.5) / SH_C0).astype(np.float32), "shN": rest.astype(np.float32)}
+
+
+def gzip_with_comment(payload: bytes, comment: str) -> bytes:
+    """``payload`` as a gzip member whose header carries ``comment`` (RFC 1952 FCOMMENT), which every
+    gzip reader skips: the .spz container is gzip, and this is where vitrina's signature fits."""
+    deflate = zlib.compressobj(9, zlib.DEFLATED, -15)
+    body = deflate.compress(payload) + deflate.flush()
+    header = b"\x1f\x8b\x08\x10" + b"\x00" * 4 + b"\x02\xff" + comment.encode("latin-1") + b"\x00"
+    return header + body + struct.pack("<II", zlib.crc32(payload), len(payload) & 0xFFFFFFFF)
+
+
+def write_splat_spz(out: Path, splats: Splats) -> None:
+    """Niantic's SPZ (version 3, the gzip container every SPZ reader opens), encoded by gsply."""
+    import gzip
+    import tempfile
+
+    import gsply
+
+    from vitrina.outputs import SIGNATURE
+
+    arrays = splat_arrays(splats)
+    with tempfile.TemporaryDirectory(dir=Path(out).parent, prefix=".vitrina-spz-") as tmp:
+        raw = Path(tmp) / "splats.spz"
+        gsply.write_spz(raw, gsply.GSData(**arrays), version=3)
+        payload = gzip.decompress(raw.read_bytes())
+    with atomic_file(out) as tmp:
+        tmp.write_bytes(gzip_with_comment(payload, f"{SIGNATURE} (+Y up, 1 unit = 1 m)"))
+
+
 def export_splats(source: Path, out: Path, level: int = 0, min_opacity: float = 0.02, max_splats: int | None = None,
-                  max_memory: int | None = None) -> dict:
-    """``vitrina export --format splat``; ``out`` was checked by the caller. Returns what was written."""
+                  max_memory: int | None = None, spz: bool = False) -> dict:
+    """``vitrina export --format splat`` (a PLY), or ``spz``; ``out`` was checked by the caller. Returns
+    what was written."""
     if not 0 < min_opacity < 1:
         raise VitrinaError(f"--min-opacity {min_opacity}: give a value between 0 and 1")
     if max_splats is not None and max_splats < 1:
@@ -184,7 +219,7 @@ def export_splats(source: Path, out: Path, level: int = 0, min_opacity: float = 
     splats = fit(splats, max_splats)
     if not len(splats):
         raise VitrinaError(f"no voxel reaches opacity {min_opacity}: lower --min-opacity")
-    write_splat_ply(out, splats)
+    (write_splat_spz if spz else write_splat_ply)(out, splats)
     world = splats.positions
     return {"splats": len(splats), "sh_degree": 0 if splats.view is None else 1, "level": splats.level,
             "voxel_size": splats.voxel_size, "reduced": splats.note or None,
