@@ -1,4 +1,5 @@
-"""Shared fixtures: the real datasets of ../shared/data (override with VITRINA_DATA)."""
+"""Shared fixtures: the real datasets of ../shared/data (override with VITRINA_DATA); one headless Chromium
+for every browser test (Playwright's sync API allows one instance per process)."""
 import os
 from pathlib import Path
 
@@ -12,3 +13,19 @@ def data_dir() -> Path:
     if not DATA.is_dir():
         pytest.fail(f"test data not found at {DATA}: check out ../shared beside the repo or set VITRINA_DATA")
     return DATA
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+BROWSER_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]  # WebGL2 in software: no GPU here
+
+
+@pytest.fixture(scope="session")
+def browser():
+    if not CHROMIUM.exists():
+        pytest.fail("no /usr/bin/chromium: run scripts/system-deps.sh test (make test does)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS)
+        yield chromium
+        chromium.close()

@@ -12,7 +12,6 @@ import trimesh
 from PIL import Image
 
 from test_splat import glossy_asset  # noqa: F401
-from test_viewer import browser  # noqa: F401
 from vitrina.export import ExportConfig, export
 
 NPM_DIR = Path(__file__).with_name("mesh")  # package.json + package-lock.json: @google/model-viewer

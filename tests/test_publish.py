@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from test_viewer import HEADSET, browser, camera_json, dynamic_asset, image_of, iwer_script, object_fraction  # noqa: F401
+from test_viewer import HEADSET, camera_json, dynamic_asset, image_of, iwer_script, object_fraction  # noqa: F401
 from vitrina.asset import read_asset
 from vitrina.cli import main
 from vitrina.evaluate import psnr
@@ -71,7 +71,7 @@ def events(page, kind: str) -> list:
     return [detail for name, detail in page.evaluate("() => window.seen") if name == kind]
 
 
-def open_site(browser, url, size=(320, 200), init=""):  # noqa: F811
+def open_site(browser, url, size=(320, 200), init=""):
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     errors = []
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
@@ -122,10 +122,11 @@ def test_published_page_draws_plays_turns_and_reports(browser, site, dynamic_ass
     assert object_fraction(screen, asset.background) > 0.05  # the canvas shows the scene, not a blank page
     assert psnr(image_of(shot), reference) >= 50.0  # the viewer's own image (as test_viewer measures)
     # the drag turned the orbit by 40 px * 0.008 rad from where autorotation had it (which ran on until
-    # the button went down), and the last event (once the moves stopped) says where the drag left it
+    # the button went down, by at most one more frame of 0.1 s), and the last event (once the moves
+    # stopped) says where the drag left it
     assert moved[-1]["mode"] == "orbit" and moved[-1]["azimuthDeg"] == pytest.approx(math.degrees(after), abs=1e-9)
-    turned = math.degrees(after - before)
-    assert -math.degrees(40 * 0.008) - 0.01 <= turned <= -math.degrees(40 * 0.008) + drift + 0.01, (turned, drift)
+    turned, frame = math.degrees(after - before), math.degrees(AUTOROTATE_RAD_S) * 0.1
+    assert -math.degrees(40 * 0.008) - 0.01 <= turned <= -math.degrees(40 * 0.008) + drift + frame, (turned, drift)
     assert all(u.startswith(origin + path) for u in requests), requests  # relative URLs: under the sub-path only
 
 

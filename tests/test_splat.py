@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 from plyfile import PlyData
 
-from test_viewer import browser, object_fraction  # noqa: F401
+from test_viewer import object_fraction
 from vitrina.asset import read_asset, write_asset
 from vitrina.bake import BakeConfig, bake
 from vitrina.cli import main
@@ -53,7 +53,7 @@ def glossy_asset(tmp_path_factory) -> Path:
     return write_asset(tmp_path_factory.mktemp("glossy") / "glossy.vitrina", result.asset)
 
 
-def spark_image(browser, splat: Path, cameras, i: int, background) -> tuple[np.ndarray, bool]:  # noqa: F811
+def spark_image(browser, splat: Path, cameras, i: int, background) -> tuple[np.ndarray, bool]:
     """Spark's picture of ``splat`` from camera ``i`` (vitrina's frame, turned into the file's +Y up)."""
     page = browser.new_page(viewport={"width": int(cameras.width[i]), "height": int(cameras.height[i])})
     errors = []
@@ -114,7 +114,7 @@ def test_splat_ply_is_the_standard_3dgs_layout(glossy_asset, tmp_path):
     assert tiny["splats"] == 100 and "faintest dropped" in tiny["reduced"]
 
 
-def test_spark_renders_the_export_as_the_player_draws_the_asset(browser, npm_packages, glossy_asset, tmp_path):  # noqa: F811
+def test_spark_renders_the_export_as_the_player_draws_the_asset(browser, npm_packages, glossy_asset, tmp_path):
     asset = read_asset(glossy_asset)
     player = PlayerScene.from_asset(asset)
     diffuse_player = PlayerScene.from_asset(asset)

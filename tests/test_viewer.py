@@ -35,10 +35,8 @@ from vitrina.errors import VitrinaError
 from vitrina.viewer import ASSET_URL, ViewerConfig, make_server
 from vitrina.viewer.server import page_cannot_draw
 
-CHROMIUM = Path("/usr/bin/chromium")
 NPM_DIR = Path(__file__).with_name("viewer")  # package.json + package-lock.json: iwer, for the tests only
 IWER = NPM_DIR / "node_modules" / "iwer" / "build" / "iwer.js"
-BROWSER_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 # iwer plays the headset: a Quest 3 with both eyes, installed before the page's own scripts run
 HEADSET = ("const device = new IWER.XRDevice(IWER.metaQuest3);"
            "device.installRuntime({forceInstall: true}); device.stereoEnabled = true; window.xrDevice = device;")
@@ -66,18 +64,6 @@ def iwer_script() -> str:
         if done.returncode:
             pytest.fail(f"npm ci in {NPM_DIR} failed: {done.stderr.strip().splitlines()[-1:]}")
     return IWER.read_text()
-
-
-@pytest.fixture(scope="session")
-def browser():
-    if not CHROMIUM.exists():
-        pytest.fail("no /usr/bin/chromium: run scripts/system-deps.sh test (make test does)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        chromium = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS)
-        yield chromium
-        chromium.close()
 
 
 class Served:
