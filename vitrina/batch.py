@@ -28,7 +28,7 @@ import signal
 import socket
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from urllib.parse import quote
 
@@ -344,8 +344,8 @@ def _schedule(todo: list[Product], config: BatchConfig, runs: dict, folders: dic
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt in each running chain: training writes its checkpoint
-        display.message(f"stopping: {len(pending)} products cancelled, waiting up to {config.cancel_wait_s:.0f} s "
-                        "for their checkpoints")
+        display.stopping(f"stopping: {len(pending)} products cancelled, waiting up to {config.cancel_wait_s:.0f} s "
+                         "for their checkpoints")
         if pending:
             ray.wait(list(pending), num_returns=len(pending), timeout=config.cancel_wait_s)
         for p in pending.values():
@@ -574,6 +574,12 @@ class BatchDisplay:
         if name in self.rows:
             self.progress.remove_task(self.rows.pop(name))
         self.message(line)
+
+    def stopping(self, text: str) -> None:
+        """On the bar and in the log only: the batch's one line on Ctrl-C is its error."""
+        self._write(text)
+        if self.total is not None:
+            self.progress.update(self.total, description=text)
 
     def end(self, counts: dict) -> None:
         self.update(counts, {}, None)
