@@ -242,6 +242,7 @@ def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp
     from vitrina.fields.background import EnvironmentMap
     from vitrina.train import TrainConfig, Trainer
     from vitrina.checkpoint import load_field
+    from vitrina.runs import CheckpointMeta
     from vitrina.train.run import save_run_checkpoint
 
     env = EnvironmentMap(8)
@@ -260,9 +261,10 @@ def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp
     expected = env.mean_seen(trainer.rays.dirs)
     torch.testing.assert_close(extra["background_seen"], expected)
     messages = []
-    assert asset_background(extra, messages.append) == pytest.approx(tuple(expected.tolist()))
+    meta = CheckpointMeta.from_extra(extra)
+    assert asset_background(meta, messages.append) == pytest.approx(tuple(expected.tolist()))
     assert "mean over the training views' rays" in messages[0]
-    assert asset_background({"background": torch.ones(3), "envmap": None}, messages.append) == (1.0, 1.0, 1.0)
+    assert asset_background(CheckpointMeta(background=torch.ones(3)), messages.append) == (1.0, 1.0, 1.0)
 
 
 def test_a_runs_bake_checks_from_its_training_cameras(data_dir, tmp_path):

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from vitrina.bake.config import BakeConfig, LodConfig
+from vitrina.batch import BatchConfig
 from vitrina.capture.pipeline import CaptureConfig
 from vitrina.configs import from_dict, to_dict
 from vitrina.errors import VitrinaError
@@ -24,7 +25,7 @@ from vitrina.viewer.server import ViewerConfig
 
 CONFIGS = [TrainConfig, DynamicTrainConfig, GridFieldConfig, DeformationFieldConfig, GeometryPriorConfig, BakeConfig,
            LodConfig, CaptureConfig, SegmentConfig, GeometryConfig, ReportConfig, ExportConfig, RenderConfig,
-           ViewerConfig, SynthConfig, RunConfig, DemoConfig]
+           ViewerConfig, SynthConfig, RunConfig, DemoConfig, BatchConfig]
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
@@ -63,8 +64,8 @@ def test_every_config_class_is_tested():
 
     found = set()
     for module in pkgutil.walk_packages(vitrina.__path__, "vitrina."):
-        if module.name == "vitrina.__main__" or module.name.startswith(("vitrina.batch", "vitrina.publish")):
-            continue  # their configs are covered by their own tests
+        if module.name == "vitrina.__main__":
+            continue
         for value in vars(importlib.import_module(module.name)).values():
             if dataclasses.is_dataclass(value) and isinstance(value, type) and value.__name__.endswith("Config") \
                     and value.__module__ == module.name:

@@ -283,6 +283,26 @@ def test_resume_without_a_checkpoint_says_so(data_dir, tmp_path, monkeypatch, ca
     assert "does not exist" in one_error_line(capsys)
 
 
+def test_ctrl_c_during_a_growth_checkpoints_the_grown_grid(data_dir, tmp_path, monkeypatch):
+    """A Ctrl-C that arrives while the grid is being resampled takes effect once it is whole: the
+    checkpoint then holds the grown grid and resumes."""
+    from vitrina.train.schedule import Growth
+
+    data, run = data_dir / "dnerf_lego_tiny", tmp_path / "run"
+    original = Growth.grow
+
+    def grow(self, trainer, resolution):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C as the growth starts
+        original(self, trainer, resolution)
+
+    monkeypatch.setattr(Growth, "grow", grow)
+    with pytest.raises(VitrinaError, match="interrupted at step 30; checkpoint saved"):
+        train_run(data, run, TrainConfig(**SMALL), train_views="0:50:5", log=lambda *_: None)
+    monkeypatch.undo()
+    assert torch.load(run / "checkpoints" / "field.pt", weights_only=True)["resolution"] == 48
+    assert train_run(data, run, TrainConfig(**SMALL), resume=True, log=lambda *_: None)["steps"] == 60
+
+
 def _wait_for(process, text: str, timeout: float = 120.0) -> str:
     """Read ``process``'s stderr until a line holds ``text``; returns what was read."""
     seen = ""

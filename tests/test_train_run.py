@@ -64,3 +64,40 @@ def test_cli_train_and_eval_contract(data_dir, tmp_path, capsys):
     assert result["psnr"] == pytest.approx(np.mean([m["psnr"] for m in metrics["frames"].values()]), abs=1e-3)
     assert 0 < metrics["ssim"] < 1 and "unavailable" in metrics["lpips"]
     assert main(["eval", str(tmp_path / "nothing"), "--data", str(data_dir / "dnerf_lego_tiny"), "-o", str(out)]) == 1
+
+
+def test_dynamic_run_interrupts_and_resumes(data_dir, tmp_path, monkeypatch):
+    """A clip's run: Ctrl-C at step 25, the checkpoint pair of that step (with the deformation), --resume
+    to the end with every logged step once; its config.json round-trips (the static and dynamic configs
+    share one reader) and records the settings resolved at start."""
+    from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer
+
+    data, run = data_dir / "dnerf_lego_tiny", tmp_path / "clip_run"
+    config = DynamicTrainConfig(max_steps=40, budget_minutes=5, rays_per_step=512, log_every=10,
+                                resolution_schedule=((0.0, 24), (0.5, 32)), occupancy_warmup=20, occupancy_every=20,
+                                time_points=256)
+    original = DynamicTrainer.train_step
+
+    def interrupt_at_25(self, *args):
+        if self.step == 25:
+            raise KeyboardInterrupt
+        return original(self, *args)
+
+    monkeypatch.setattr(DynamicTrainer, "train_step", interrupt_at_25)
+    with pytest.raises(VitrinaError, match="interrupted at step 25; checkpoint saved.*--dynamic.*--resume"):
+        train_run(data, run, config, train_views="0:40:4", holdout_views="1,5", checkpoint_every=10,
+                  log=lambda *_: None)
+    monkeypatch.undo()
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["kind"] == "dynamic" and saved["resolved"]["tv_colour"] == {"value": 6e-3, "why": "configured"}
+    torch = __import__("torch")
+    field = torch.load(run / "checkpoints" / "field.pt", weights_only=False)
+    assert field["extra"]["step"] == 25 and field["extra"]["dynamic"]["deformation"]
+    with pytest.raises(VitrinaError, match="is a dynamic run; resume it with --dynamic"):
+        train_run(data, run, TrainConfig(**SMALL), resume=True, log=lambda *_: None)
+    summary = train_run(data, run, config, resume=True, log=lambda *_: None)
+    assert summary["steps"] == 40 and summary["parameters"]["deformation"] > 10_000 and summary["psnr"] > 12
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [10, 20, 30, 40]
+    result = eval_run(run, None, "train", 8, tmp_path / "eval")  # a dynamic run's frames at their times
+    assert result["psnr"] > 12

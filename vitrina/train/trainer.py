@@ -18,6 +18,7 @@ import torch
 from vitrina.datasets import Scene
 from vitrina.errors import VitrinaError
 from vitrina.fields.regularizers import add_tv_grad
+from vitrina.interrupts import deferred
 from vitrina.train.config import SEMANTIC_WEIGHTS, TrainConfig
 from vitrina.train.data import TrainData
 from vitrina.train.model import StaticModel
@@ -96,7 +97,8 @@ class Trainer:
                 if progress >= 1.0 or self.schedule.finished(self.step):
                     break
                 for resolution in self.schedule.growth_due(progress):
-                    self.grow(resolution)
+                    with deferred():  # a Ctrl-C mid-growth would checkpoint a half-resampled grid
+                        self.grow(resolution)
                 record = self.train_step(self.learning_rate(progress), progress)
                 self.schedule.check_convergence(self.step, record["loss"])
                 if self.step % cfg.log_every == 0:
