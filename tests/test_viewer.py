@@ -9,7 +9,6 @@ import math
 import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -20,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _asset_files import chunk_data, mutations, pack, reseal
+from _asset_files import chunk_data, mutations, pack
 from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, asset_bytes, parse_asset, read_asset, \
     write_asset
 from vitrina.bake import BakeConfig, bake, bake_run

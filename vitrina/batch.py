@@ -33,9 +33,11 @@ from pathlib import Path
 from urllib.parse import quote
 
 from vitrina.bake import PRESETS
+from vitrina.configs import jsonable
 from vitrina.errors import VitrinaError
 from vitrina.outputs import atomic_text, check_folder, check_writable, foreign_entries, folder_kind, make_folder
-from vitrina.pipeline import LOG, REPORT_STAGE, STATE, STATIC_STAGES, Chain, Display, RunConfig, run_chain
+from vitrina.pipeline import (LOG, REPORT_STAGE, STATE, STATIC_STAGES, Chain, Display, LoggedProgress, RunConfig,
+                              run_chain)
 
 SUMMARY, PAGE, BATCH_LOG = "catalogue.json", "catalogue.html", "batch.log"
 PRODUCTS, THUMBS, RUNNING = "products", "thumbs", "running"
@@ -449,7 +451,7 @@ class Summary:
         counts = self.counts()
         summary = {"catalogue": str(self.catalogue.resolve()), "updated": time.strftime("%Y-%m-%d %H:%M:%S"),
                    "counts": counts, "products": rows,
-                   "config": _jsonable({k: v for k, v in asdict(self.config).items() if k != "run"})}
+                   "config": jsonable({k: v for k, v in asdict(self.config).items() if k != "run"})}
         atomic_text(self.out / SUMMARY, json.dumps(summary, indent=2))
         atomic_text(self.out / PAGE, render_catalogue_html(summary))
         return summary
@@ -478,14 +480,6 @@ def _read_json(path: Path):
         return json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return str(value) if isinstance(value, Path) else value
 
 
 def render_catalogue_html(summary: dict) -> str:
@@ -522,35 +516,17 @@ def render_catalogue_html(summary: dict) -> str:
 
 
 # ---- progress -----------------------------------------------------------------------------------------
-class BatchDisplay:
+class BatchDisplay(LoggedProgress):
     """One rich progress display for the batch: a bar of finished products (done / running / failed,
     the ETA from the finished ones' pace), a row per running product (its chain's latest line); each
     product's end is printed above it and appended to ``OUT/batch.log``."""
 
-    def __init__(self, out: Path, console=None):
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    log_name = BATCH_LOG
 
-        self.out = Path(out)
-        self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}", markup=False), BarColumn(),
-                                 MofNCompleteColumn(), TimeElapsedColumn(), console=console or Console(stderr=True))
+    def __init__(self, out: Path, console=None):
+        super().__init__(out, console, counted=True)
         self.total = None
         self.rows: dict = {}
-        self.file = None
-
-    def __enter__(self) -> "BatchDisplay":
-        self.file = open(self.out / BATCH_LOG, "a")
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.progress.stop()
-        self.file.close()
-
-    def _write(self, text: str) -> None:
-        if self.file is not None:
-            self.file.write(f"{time.strftime('%H:%M:%S')} {text}\n")
-            self.file.flush()
 
     def message(self, text: str) -> None:
         self._write(text)

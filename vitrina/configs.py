@@ -18,16 +18,20 @@ C = TypeVar("C")
 
 def to_dict(config) -> dict:
     """A config dataclass as JSON-ready values (tuples become lists, paths strings)."""
-    return _plain(dataclasses.asdict(config))
+    return jsonable(dataclasses.asdict(config))
 
 
-def _plain(value):
+def jsonable(value):
+    """``value`` with tuples as lists, paths as strings and NumPy values as Python ones: what
+    ``json.dumps`` takes (configs, reports, the chain's state)."""
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, Path):
         return str(value)
+    if hasattr(value, "tolist") and type(value).__module__ == "numpy":  # arrays and scalars, without importing numpy
+        return value.tolist()
     return value
 
 

@@ -22,7 +22,7 @@ import os
 import shutil
 import time
 import traceback
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -30,6 +30,7 @@ import numpy as np
 
 from vitrina.bake import PRESETS, bake_run, preset
 from vitrina.capture import CaptureConfig, process
+from vitrina.configs import jsonable, to_dict
 from vitrina.errors import VitrinaError
 from vitrina.report import ReportConfig, build_report
 from vitrina.outputs import atomic_text, check_writable, folder_kind, make_folder
@@ -98,7 +99,7 @@ class Chain:
         self.results: dict[str, dict] = {name: s.get("result", {}) for name, s in self.state["stages"].items()}
 
     def _save_state(self) -> None:
-        atomic_text(self.out / STATE, json.dumps(self.state | {"config": _jsonable(asdict(self.config))}, indent=2))
+        atomic_text(self.out / STATE, json.dumps(self.state | {"config": to_dict(self.config)}, indent=2))
 
     def done(self, stage: Stage) -> bool:
         entry = self.state["stages"].get(stage.name, {})
@@ -136,7 +137,7 @@ class Chain:
                 raise StageError(f"stage {stage.name} failed: {what}") from None
             seconds = round(time.perf_counter() - start, 1)
             self.results[stage.name] = result
-            self.state["stages"][stage.name] = {"status": "done", "seconds": seconds, "result": _jsonable(result)}
+            self.state["stages"][stage.name] = {"status": "done", "seconds": seconds, "result": jsonable(result)}
             self._save_state()
             self.log.finished(stage.name, seconds)
         return self.state
@@ -170,18 +171,6 @@ def load_state(source: Path, out: Path, force: bool) -> dict:
             raise VitrinaError(f"{out} exists and is not a vitrina run folder (it holds {', '.join(sorted(others)[:3])}"
                                f"{' ...' if len(others) > 3 else ''}); choose another -o")
     return {"input": str(source.resolve()), "stages": {}}
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 # ---- the stages ---------------------------------------------------------------------------------------
@@ -360,24 +349,26 @@ def demo(out: Path, config: DemoConfig = DemoConfig(), force: bool = False, log=
 
 
 # ---- progress ---------------------------------------------------------------------------------------
-class Display:
-    """One rich progress display for the chain: a row per stage (its latest message, a bar while
-    training), and every message also appended to ``OUT/pipeline.log``."""
+class LoggedProgress:
+    """A rich progress display (``columns`` before the elapsed time) whose every line is also appended,
+    time-stamped, to ``out/log_name``: the chain's and the batch's displays."""
 
-    def __init__(self, out: Path, console=None):
+    log_name = LOG
+
+    def __init__(self, out: Path, console=None, counted: bool = False):
         from rich.console import Console
-        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
+                                   TimeElapsedColumn)
 
         self.out = Path(out)
-        self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}", markup=False), BarColumn(),
-                                 TimeElapsedColumn(), console=console or Console(stderr=True))
-        self.task = None
-        self.name = ""
+        columns = [SpinnerColumn(), TextColumn("{task.description}", markup=False), BarColumn()]
+        columns += [MofNCompleteColumn()] if counted else []
+        self.progress = Progress(*columns, TimeElapsedColumn(), console=console or Console(stderr=True))
         self.file = None
 
-    def __enter__(self) -> "Display":
+    def __enter__(self):
         self.out.mkdir(parents=True, exist_ok=True)
-        self.file = open(self.out / LOG, "a")
+        self.file = open(self.out / self.log_name, "a")
         self.progress.start()
         return self
 
@@ -389,6 +380,16 @@ class Display:
         if self.file is not None:
             self.file.write(f"{time.strftime('%H:%M:%S')} {text}\n")
             self.file.flush()
+
+
+class Display(LoggedProgress):
+    """One rich progress display for the chain: a row per stage (its latest message, a bar while
+    training), and every message also appended to ``OUT/pipeline.log``."""
+
+    def __init__(self, out: Path, console=None):
+        super().__init__(out, console)
+        self.task = None
+        self.name = ""
 
     def stage(self, k: int, n: int, name: str, skipped: bool = False) -> None:
         self.name = f"[{k}/{n}] {name}"

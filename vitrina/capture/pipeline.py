@@ -24,7 +24,8 @@ from vitrina.sfm.depth import sparse_depth
 from vitrina.capture.intake import Log, Shot
 from vitrina.errors import CaptureError
 from vitrina.capture.normalize import compute_normalization, normalize_scene
-from vitrina.datasets.transforms import jsonable, replace_dir, write_scene
+from vitrina.configs import jsonable
+from vitrina.datasets.transforms import replace_dir, write_scene
 from vitrina.outputs import check_folder
 
 REPORT_NAME = "capture_report.json"

@@ -22,6 +22,7 @@ import numpy as np
 from PIL import Image
 
 from vitrina.cameras import Cameras, focal_from_fov
+from vitrina.configs import jsonable
 from vitrina.datasets.scene import DatasetError, Scene
 from vitrina.images import image_size
 
@@ -408,17 +409,3 @@ def encode_depth_mm16(depth: np.ndarray, scale: float = 1e-3) -> np.ndarray:
 
 def save_png(path: Path, array: np.ndarray) -> None:
     Image.fromarray(array).save(path)
-
-
-def jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    return value

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from vitrina.datasets.scene import SEMANTIC_CLASSES, Scene
-from vitrina.datasets.transforms import jsonable, read_json, save_png, write_scene
+from vitrina.configs import jsonable
+from vitrina.datasets.transforms import read_json, save_png, write_scene
 from vitrina.outputs import check_folder
 from vitrina.segment.masks import SegmentError, is_semantic
 from vitrina.segment.pipeline import Segmentation

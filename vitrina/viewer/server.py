@@ -21,7 +21,6 @@ import os
 import queue
 import re
 import socket
-import ssl
 import sys
 import threading
 import webbrowser
