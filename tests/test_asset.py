@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from _asset_files import chunk_data, mutations, pack, repack, reseal
-from vitrina.asset import ALIGN, DENSE_BYTES_PER_VOXEL, MAGIC, Asset, Deformation, DynamicObject, QuantizedLevel, \
+from vitrina.asset import ALIGN, MAGIC, Asset, Deformation, DynamicObject, QuantizedLevel, \
     StaticObject, asset_bytes, parse_asset, read_asset, write_asset
 from vitrina.cameras import Cameras, look_at
 from vitrina.errors import VitrinaError
@@ -299,11 +299,7 @@ def test_declared_sizes_are_bounded_by_the_file_before_any_array_exists():
     finally:
         tracemalloc.stop()
     assert peak < 1 << 20, peak
-    # what a dense decode of it would need: the figure export / render check against their memory limit
-    assert asset.dense_bytes(0) == 4096 ** 3 * DENSE_BYTES_PER_VOXEL == 4096 ** 3 * 16
-    assert random_asset().dense_bytes(2) == 8 ** 3 * 16
-    with pytest.raises(VitrinaError, match="levels 0 to 0"):
-        asset.dense_bytes(1)
+    assert asset.static.levels[0].dims == (4096,) * 3 and asset.static.levels[0].brick_count == 2
     # the same file declaring bricks of 8: a 512^3 int32 grid (512 MiB) cannot be in 2.5 MiB
     doc = json.loads(chunk_data(data)[0])
     doc["objects"][0]["levels"][0].update(brick_size=8, bricks=[512] * 3)

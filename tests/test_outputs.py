@@ -380,3 +380,26 @@ def test_chain_force_never_writes_into_a_users_folder(tmp_path, capsys):
         assert main(["run", str(photos), "-o", str(mine), *flags]) == 1
         assert "not a vitrina run folder" in one_error_line(capsys)
     assert snapshot(mine) == before
+
+
+def test_export_and_render_of_a_sparse_giant_refuse_before_allocating(tmp_path, capsys):
+    """The reliability table's asset: 2.5 MB declaring a 4096^3 level with 2 bricks at opposite corners.
+    Reading it is cheap (views into the file); a dense export of it would be terabytes: refused with the
+    figure, by the default limit, before any array is made."""
+    import tracemalloc
+
+    from test_asset import sparse_giant
+    from vitrina.asset import write_asset
+
+    giant = write_asset(tmp_path / "giant.vitrina", sparse_giant())
+    assert giant.stat().st_size < 3 << 20
+    tracemalloc.start()
+    try:
+        assert main(["export", str(giant), "-o", str(tmp_path / "giant.glb")]) == 1
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    line = one_error_line(capsys)
+    assert "TB of memory" in line and "4098x4098x4098" in line
+    assert peak < 64 << 20, peak
+    assert not (tmp_path / "giant.glb").exists()

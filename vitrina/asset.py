@@ -43,7 +43,6 @@ MAX_VIEW = 1e3  # |coefficient| bound (logit units per unit of direction)
 _HEADER = struct.Struct("<4sII")
 _CHUNK = struct.Struct("<I4s")
 _CRCS = struct.Struct("<II")  # the CRC chunk's data: CRC-32 of the JSON data, of the BIN data
-DENSE_BYTES_PER_VOXEL = 16  # a dense decode holds float32 density and float32 RGB per voxel (export's volume)
 IDENTITY = tuple(float(v) for v in np.eye(4).ravel())
 
 
@@ -150,15 +149,6 @@ class Asset:
     bake: dict = field(default_factory=dict)  # the bake report (settings, statistics); informative only
     skipped_objects: list[str] = field(default_factory=list)  # objects of kinds this reader does not know
     dynamic: list[DynamicObject] = field(default_factory=list)
-
-    def dense_bytes(self, level: int = 0, bytes_per_voxel: int = DENSE_BYTES_PER_VOXEL) -> int:
-        """Bytes a dense decode of static LOD ``level`` needs (every voxel of its dims, stored or not):
-        what a caller checks against a memory limit before decoding. A sparse file can declare far more
-        than it stores."""
-        levels = self.static.levels
-        if not 0 <= level < len(levels):
-            raise VitrinaError(f"level {level}: this asset has levels 0 to {len(levels) - 1}")
-        return math.prod(levels[level].dims) * bytes_per_voxel
 
 
 # ---- writing --------------------------------------------------------------------------------------------
