@@ -12,7 +12,7 @@ QUIET  := 2>&1 | { grep -v "is ignored: it is neither" || true; }
 
 setup: $(STAMP)
 
-# torch first and pinned: any looser requirement resolves to a multi-GB CUDA build (shared/notes/platform.md).
+# torch first and pinned: any looser requirement resolves to a multi-GB CUDA build (docs/benchmarks.md, Platform).
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	@scripts/system-deps.sh test
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)

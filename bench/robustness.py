@@ -4,7 +4,7 @@
 
 For each dataset a clean run, then runs with a share of the 20 training inputs corrupted:
 Gaussian blur (sigma 1 and 2 px at the images' resolution) on 10/20/30% of them, and an occluder
-(an opaque rectangle of one random colour covering 20% or 40% of the image) on 10/20% of them.
+(an opaque rectangle of one random color covering 20% or 40% of the image) on 10/20% of them.
 vitrina's capture checks are on: every training set goes through the same blur / exposure check
 as ``vitrina process`` (:func:`vitrina.capture.intake.check_shots`, default thresholds) and the
 images it drops are not trained on; then SfM points are triangulated on what is left with the

@@ -2,16 +2,16 @@
 
     .venv/bin/python bench/static.py [--budget-minutes 10] [--datasets lego,dtu,fern] [--priors both]
     .venv/bin/python bench/static.py --datasets dtu --priors on --semantic-ablation --max-steps 3000 --budget-minutes 600
-    .venv/bin/python bench/static.py --datasets lego,dtu --priors on --sh-degree 0   # RGB colour (default: per protocol)
+    .venv/bin/python bench/static.py --datasets lego,dtu --priors on --sh-degree 0   # RGB color (default: per protocol)
     .venv/bin/python bench/static.py --datasets lego,dtu --priors on --appearance-loss mse   # L_app ablation
 
-Protocols (shared/data/README.md):
+Protocols (docs/datasets.md):
 - lego: Blender lego, train frames 0:100:5 (20 views), every 8th test frame, whole image;
 - dtu: DTU scan65 at 400x300, 20 views spread over the 49, evaluated on the other 29 inside the mask;
 - fern: LLFF fern at 504x378, every 8th image held out (17 train, 3 test);
 - synth: the built-in watch scene, 20 views at 400x300, 6 held-out views, scored inside the product
   and stand masks (``--semantic-ablation`` adds a run with the paper's semantic L_app weights).
-Colour: view-dependent (``--sh-degree 1``) for the glossy lego and DTU, where it wins at the budget, RGB
+Color: view-dependent (``--sh-degree 1``) for the glossy lego and DTU, where it wins at the budget, RGB
 for fern and synth (``PROTOCOL_SH_DEGREE``; ``--sh-degree`` sets one for all).
 Priors "on" = the trainer's defaults: sparse points triangulated on the training views with the
 poses fixed, outlier filter + Poisson surface -> dense initialisation, uniform L_app (the semantic
@@ -66,7 +66,7 @@ def synth():
 
 
 PROTOCOLS = {"lego": lego, "dtu": dtu, "fern": fern, "synth": synth}
-# the colour each protocol is measured with (README, "view-dependent colour"): degree-1 SH wins on the
+# the color each protocol is measured with (README, "view-dependent color"): degree-1 SH wins on the
 # glossy lego and DTU at 10 minutes and loses on the diffuse synth product; fern's in NDC is not measured
 PROTOCOL_SH_DEGREE = {"lego": 1, "dtu": 1, "fern": 0, "synth": 0}
 
@@ -161,7 +161,7 @@ def main() -> None:
     parser.add_argument("--semantic-ablation", action="store_true",
                         help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (the semantic ablation)")
     parser.add_argument("--sh-degree", type=int, choices=[0, 1], default=None,
-                        help="0: RGB, 1: view-dependent colour (degree-1 spherical harmonics, see README); "
+                        help="0: RGB, 1: view-dependent color (degree-1 spherical harmonics, see README); "
                              "default: each protocol's (lego, dtu 1; fern, synth 0)")
     parser.add_argument("--appearance-loss", choices=["mse", "l1"], default=None,
                         help="L_app (default: the trainer's, MSE; see TrainConfig.appearance_loss)")

@@ -9,7 +9,7 @@ BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 
 def textured_field(resolution: int = 40, sh_degree: int = 0) -> GridField:
-    """A ball of radius 0.55 and a block, colour logits a smooth 3-D pattern. Density per scene unit
+    """A ball of radius 0.55 and a block, color logits a smooth 3-D pattern. Density per scene unit
     is 60 inside (opaque within two level-0 voxels of the tests' bakes) and ~0 outside."""
     field = GridField(GridFieldConfig(resolution=resolution, sh_degree=sh_degree), BOX)
     t = torch.linspace(-1, 1, resolution)
@@ -21,10 +21,10 @@ def textured_field(resolution: int = 40, sh_degree: int = 0) -> GridField:
     logits = torch.stack([torch.sin(5 * x + 1), torch.cos(4 * y - z), torch.sin(3 * z + 2 * x)], -1) * 2.0
     with torch.no_grad():
         field.density.copy_(raw.reshape(-1, 1))
-        colour = torch.zeros(resolution ** 3, field.config.channels - 1)
+        color = torch.zeros(resolution ** 3, field.config.channels - 1)
         ncoef = (sh_degree + 1) ** 2
-        colour[:, ::ncoef] = logits.reshape(-1, 3)
-        field.colour.copy_(colour)
+        color[:, ::ncoef] = logits.reshape(-1, 3)
+        field.color.copy_(color)
     return field
 
 
@@ -37,13 +37,13 @@ def dense_density(field: GridField, origin, voxel_size: float, dims) -> np.ndarr
 
 
 def glossy_field(resolution: int = 40) -> GridField:
-    """:func:`textured_field` with view-dependent colour (degree-1 SH): per channel a smooth pattern
+    """:func:`textured_field` with view-dependent color (degree-1 SH): per channel a smooth pattern
     of degree-1 coefficients, up to ~1.5 logit units of change with the direction (highlights)."""
     field = textured_field(resolution, sh_degree=1)
     t = torch.linspace(-1, 1, resolution)
     x, y, z = torch.meshgrid(t, t, t, indexing="ij")
     with torch.no_grad():
-        view = field.colour.view(resolution, resolution, resolution, 3, 4)
+        view = field.color.view(resolution, resolution, resolution, 3, 4)
         for ch in range(3):
             view[..., ch, 1] = 2.0 * torch.cos(2 * x + ch)
             view[..., ch, 2] = 2.0 * torch.sin(3 * y - ch)
@@ -60,16 +60,16 @@ def sparse_and_masked_dense(r: int = 12, sh_degree: int = 0, seed: int = 0):
     dense = GridField(GridFieldConfig(resolution=r, sh_degree=sh_degree), [[-1.0] * 3, [1.0] * 3])
     with torch.no_grad():
         dense.density.copy_(torch.randn_like(dense.density) * 3 + 2)
-        dense.colour.copy_(torch.randn_like(dense.colour))
+        dense.color.copy_(torch.randn_like(dense.color))
     t = torch.linspace(-1, 1, r)
     xyz = torch.stack(torch.meshgrid(t, t, t, indexing="ij"), -1).view(-1, 3)
     keep = xyz.norm(dim=-1) < 0.8
     sparse = GridField(dense.config, dense.box, resolution=r)
     with torch.no_grad():
         sparse.density.copy_(dense.density)
-        sparse.colour.copy_(dense.colour)
+        sparse.color.copy_(dense.color)
         sparse.resample(dense.box, r, keep)  # same box and resolution: the kept vertices' values exactly
         dense.density[~keep] = EMPTY_RAW
-        dense.colour[~keep] = 0.0
+        dense.color[~keep] = 0.0
     return sparse, dense, keep
 

@@ -60,7 +60,7 @@ def test_bytes_round_trip_is_exact(tmp_path):
 
 
 def glossy_asset(seed: int = 0) -> Asset:
-    """:func:`random_asset` with view-dependent colour on every level."""
+    """:func:`random_asset` with view-dependent color on every level."""
     rng = np.random.default_rng(seed)
     asset = random_asset(seed)
     for level in asset.static.levels:
@@ -69,7 +69,7 @@ def glossy_asset(seed: int = 0) -> Asset:
     return asset
 
 
-def test_view_dependent_colour_round_trips_and_old_fields_stay_put(tmp_path):
+def test_view_dependent_color_round_trips_and_old_fields_stay_put(tmp_path):
     asset = glossy_asset()
     data = asset_bytes(asset)
     back = parse_asset(data)
@@ -77,7 +77,7 @@ def test_view_dependent_colour_round_trips_and_old_fields_stay_put(tmp_path):
     for a, b in zip(asset.static.levels, back.static.levels):
         assert np.array_equal(a.view, b.view) and a.view_min == b.view_min and a.view_max == b.view_max
         assert b.nbytes == a.indirection.nbytes + a.rgb.nbytes + a.density.nbytes + a.view.nbytes
-    # without view-dependent colour the bytes are those of a file written before it existed: no new keys
+    # without view-dependent color the bytes are those of a file written before it existed: no new keys
     assert b'"view"' not in asset_bytes(random_asset()) and b'"view_min"' not in asset_bytes(random_asset())
     # and the player decodes the coefficients as the format says: min + q / 255 * (max - min)
     scene = PlayerScene.from_asset(back)
@@ -186,7 +186,7 @@ def test_reader_checks_offsets_ranges_and_consistency():
     assert "points outside" in one_line_error(reseal(bytes(bad), data))
 
 
-def test_reader_checks_the_view_dependent_colour():
+def test_reader_checks_the_view_dependent_color():
     data = asset_bytes(glossy_asset())
     doc = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
     cases = [
@@ -200,13 +200,13 @@ def test_reader_checks_the_view_dependent_colour():
         mutated = json.loads(json.dumps(doc))
         mutate(mutated["objects"][0]["levels"][0])
         assert expected in one_line_error(repack(mutated, data)), expected
-    # a moving object beside view-dependent colour: the viewers do not draw that pair
+    # a moving object beside view-dependent color: the viewers do not draw that pair
     asset = glossy_asset()
     still = Deformation(BOX, np.zeros((1, 2, 2, 2, 3), np.uint8), (0.0,) * 3, (0.0,) * 3, BOX, np.ones((1, 1, 1), np.uint8))
     asset.dynamic = [DynamicObject([random_level(np.random.default_rng(1), 0)], [], BOX, still)]
-    assert "view-dependent colour and dynamic objects" in one_line_error(asset_bytes(asset))
+    assert "view-dependent color and dynamic objects" in one_line_error(asset_bytes(asset))
     asset.static = random_asset().static
-    assert len(parse_asset(asset_bytes(asset)).dynamic) == 1  # the same file without view-dependent colour
+    assert len(parse_asset(asset_bytes(asset)).dynamic) == 1  # the same file without view-dependent color
 
 
 def test_unknown_objects_are_skipped_not_refused():

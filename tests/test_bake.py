@@ -36,7 +36,7 @@ def test_grid_kernel_matches_the_field_query_path(sh_degree):
     """The Numba sampler of a GridField gives what query_density / query_rgb(dirs=None) give."""
     f = textured_field(24, sh_degree)
     with torch.no_grad():
-        f.colour.add_(torch.randn_like(f.colour) * 0.5)  # view-dependent terms must be ignored
+        f.color.add_(torch.randn_like(f.color) * 0.5)  # view-dependent terms must be ignored
 
     class Generic:  # the same field seen through the generic query interface only
         box = f.box
@@ -170,7 +170,7 @@ def test_a_non_cubic_box_bakes_to_cubic_voxels_and_loads():
     with torch.no_grad():  # resample the ball field's raw grids onto the new box
         p01 = ball.normalize(pts)
         field.density.copy_(trilinear(ball.density, 40, p01))
-        field.colour.copy_(trilinear(ball.colour, 40, p01))
+        field.color.copy_(trilinear(ball.color, 40, p01))
     result = bake(field, BakeConfig(**FAST), log=lambda *_: None)
     level = result.asset.static.levels[0]
     assert level.dims == (64, 46, 46) and level.voxel_size == pytest.approx(1.7 / 64)
@@ -197,7 +197,7 @@ def test_baking_a_view_dependent_field_keeps_it_and_says_so(tmp_path):
         assert len(said) == degree and all(("baked, 9 more bytes" in m) == kept for m in said)
 
 
-def test_view_vectors_reproduce_the_fields_colour_along_any_direction():
+def test_view_vectors_reproduce_the_fields_color_along_any_direction():
     """One sample per voxel: sigmoid(logit(diffuse) + a . d) from the bake equals the field's
     query_rgb(points, d) at the sampled point (the view vectors are the SH basis, rewritten)."""
     f = glossy_field(24)
@@ -234,7 +234,7 @@ def test_a_view_dependent_bake_renders_the_fields_highlights():
     assert scores[True] >= 30.0 and scores[False] <= scores[True] - 8.0, scores
 
 
-def test_an_environment_map_is_baked_as_the_colour_the_cameras_saw(data_dir, tmp_path):
+def test_an_environment_map_is_baked_as_the_color_the_cameras_saw(data_dir, tmp_path):
     """The asset cannot carry a run's environment map: it stands in its mean over the training rays,
     which is what the cameras saw (a sphere average would weigh unseen, untrained directions)."""
     from vitrina.bake import asset_background

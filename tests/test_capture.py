@@ -236,7 +236,7 @@ def test_synth_capture_rotation_error_and_product_at_origin(synth, tmp_path):
     product = np.concatenate(product) @ inverse[:3, :3].T + inverse[:3, 3]
     assert np.abs(product).max() <= 1.0 and np.ptp(product, axis=0).max() > 0.8  # fits, and fills it
     # process segments the views (vitrina.segment): masks/ against the exact labels (measured: product
-    # 0.68-0.87, its brown strap is the floor's colour; stand 0.98; at 399x299 after undistortion).
+    # 0.68-0.87, its brown strap is the floor's color; stand 0.98; at 399x299 after undistortion).
     assert report["segment"]["sources"]["automatic"] == 20 and report["segment"]["geometry"]["stand"]
     ious = []
     for k, path in enumerate(scene.image_paths):

@@ -41,7 +41,7 @@ def test_clicks_triangulate_and_reproject_to_zero_pixels():
     assert 0.05 < error["mean_px"] < 0.3 and error["measurements"] == 5 * len(cams)
 
 
-def test_joint_rendering_adds_densities_and_weights_colours():
+def test_joint_rendering_adds_densities_and_weights_colors():
     """Where one field is empty the other renders exactly as alone; two media mix by density."""
     a, b = torch.tensor([0.0, 2.0, 3.0]), torch.tensor([1.0, 0.0, 1.0])
     ca, cb = torch.tensor([[1.0, 0, 0]] * 3), torch.tensor([[0, 0, 1.0]] * 3)
@@ -54,7 +54,7 @@ def test_joint_rendering_adds_densities_and_weights_colours():
     field = GridField(GridFieldConfig(), torch.tensor([[-1.0] * 3, [1.0] * 3]), resolution=16)
     with torch.no_grad():
         field.density.normal_(2, 2)
-        field.colour.normal_()
+        field.color.normal_()
     empty = GridField(GridFieldConfig(), torch.tensor([[0.5] * 3, [2.0] * 3]), resolution=8)
     empty.density.data.fill_(-30.0)  # softplus(-34): no density at all
     origins = torch.tensor([[0.0, 0.0, -3.0]]).repeat(64, 1) + torch.randn(64, 3) * 0.1

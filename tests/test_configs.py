@@ -36,9 +36,9 @@ def test_round_trip(cls):
 
 def test_round_trip_of_non_defaults():
     configs = [TrainConfig(semantic_weights=SEMANTIC_WEIGHTS, box="points", field=GridFieldConfig(sh_degree=1),
-                           resolution_schedule=((0.0, 32), (0.5, 48)), colour_lr=0.01),
+                           resolution_schedule=((0.0, 32), (0.5, 48)), color_lr=0.01),
                DynamicTrainConfig(region="box", region_box=((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), matte=True,
-                                  matte_colour=(1.0, 0.0, 1.0), dynamic_labels=(2,)),
+                                  matte_color=(1.0, 0.0, 1.0), dynamic_labels=(2,)),
                tiny_demo_config()]
     for config in configs:
         assert from_dict(type(config), json.loads(json.dumps(to_dict(config)))) == config

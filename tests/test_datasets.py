@@ -43,7 +43,7 @@ def test_blender_counts_and_intrinsics(lego, data_dir):
     assert img.shape == (400, 400, 3) and img[0, 0].tolist() == [1.0, 1.0, 1.0]  # white background
 
 
-def test_blender_depth_backprojects_onto_matching_colours(lego):
+def test_blender_depth_backprojects_onto_matching_colors(lego):
     test = lego.splits["test"]
     errors, baselines = [], []
     for a, b in [(0, 3), (40, 43), (120, 124)]:
@@ -59,10 +59,10 @@ def test_blender_depth_backprojects_onto_matching_colours(lego):
         visible = np.abs(depth_j - z[ok]) < 0.05  # not occluded in view j
         assert visible.mean() > 0.6
         assert np.median(np.abs(depth_j - z[ok])[visible]) < 0.02  # 8-bit depth steps are 0.031 units
-        colours_i = lego.load_image(i)[fg][ok][visible]
-        colours_j = lego.load_image(j)[px[visible, 1], px[visible, 0]]
-        errors.append(np.median(np.abs(colours_i - colours_j)))
-        baselines.append(np.median(np.abs(colours_i - np.random.default_rng(0).permutation(colours_j))))
+        colors_i = lego.load_image(i)[fg][ok][visible]
+        colors_j = lego.load_image(j)[px[visible, 1], px[visible, 0]]
+        errors.append(np.median(np.abs(colors_i - colors_j)))
+        baselines.append(np.median(np.abs(colors_i - np.random.default_rng(0).permutation(colors_j))))
     assert max(errors) < 0.03, errors
     assert max(errors) < 0.3 * min(baselines), (errors, baselines)
 
@@ -162,7 +162,7 @@ def test_llff_fern_points_land_in_the_cameras(data_dir):
     assert scene.metadata["factor"] == 8 and scene.cameras.width[0] == 504
     assert scene.cameras.fx[0] == pytest.approx(3260.526 * 504 / 4032, rel=1e-5)
     assert len(scene.points) == 10091
-    colour_err, shuffled_err = [], []
+    color_err, shuffled_err = [], []
     rng = np.random.default_rng(0)
     for i in range(len(scene)):
         uv, z = scene.cameras.project(scene.points, i)
@@ -170,9 +170,9 @@ def test_llff_fern_points_land_in_the_cameras(data_dir):
         assert ok.mean() >= 0.9, (i, ok.mean())
         px = np.floor(uv[ok]).astype(int)
         seen = scene.load_image(i)[px[:, 1], px[:, 0]] * 255
-        colour_err.append(np.median(np.abs(seen - scene.point_colors[ok]).mean(1)))
+        color_err.append(np.median(np.abs(seen - scene.point_colors[ok]).mean(1)))
         shuffled_err.append(np.median(np.abs(seen - rng.permutation(scene.point_colors[ok])).mean(1)))
-    assert np.median(colour_err) < 0.5 * np.median(shuffled_err), (colour_err, shuffled_err)
+    assert np.median(color_err) < 0.5 * np.median(shuffled_err), (color_err, shuffled_err)
 
 
 def test_llff_other_factor_and_missing_folder(data_dir):

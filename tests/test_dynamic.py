@@ -25,7 +25,7 @@ def random_dynamic(dtype=torch.float32, region_box=((-0.5, -0.5, -0.5), (0.5, 0.
     deformation = DeformationField(DeformationFieldConfig(), torch.tensor(region_box))
     with torch.no_grad():
         canonical.density.normal_(3, 2)
-        canonical.colour.normal_()
+        canonical.color.normal_()
         for p in deformation.parameters():
             p.normal_(0, 0.3)
     field = DeformedField(canonical, deformation, DynamicRegion(torch.tensor(region_box), 1), TimeAppearance(4))
@@ -230,30 +230,30 @@ def test_displace_matches_forward_and_differentiates_only_rows_with_a_gradient(k
 
 
 def test_matte_isolates_the_product_and_its_alpha_loss_makes_it_opaque(clip):
-    """--matte: the product alone on a colour far from its own, and the label maps as its alpha."""
+    """--matte: the product alone on a color far from its own, and the label maps as its alpha."""
     from dataclasses import replace
 
     from vitrina.render.deformed import render_image_deformed
-    from vitrina.train.clips import dynamic_labels, matte_colour_for, matte_scene
+    from vitrina.train.clips import dynamic_labels, matte_color_for, matte_scene
     from vitrina.train.dynamic import DynamicTrainConfig, DynamicTrainer
 
     scene, train, test = clip
     labels = dynamic_labels(scene, None)
-    colour = matte_colour_for(scene, labels, train)
+    color = matte_color_for(scene, labels, train)
     product = np.concatenate([scene.load_image(int(i))[np.isin(scene.load_mask(int(i)), labels)] for i in train])
-    assert np.percentile(np.linalg.norm(product - colour, axis=-1), 2) > 0.3  # no product pixel blends into it
-    matted = matte_scene(scene, labels, colour, "clip")
+    assert np.percentile(np.linalg.norm(product - color, axis=-1), 2) > 0.3  # no product pixel blends into it
+    matted = matte_scene(scene, labels, color, "clip")
     i = int(train[0])
     inside = np.isin(scene.load_mask(i), labels)
     assert np.array_equal(matted.load_image(i)[inside], scene.load_image(i)[inside])
-    assert np.all(matted.load_image(i)[~inside] == colour) and matted.points is None
-    assert np.array_equal(matted.background, colour)
+    assert np.all(matted.load_image(i)[~inside] == color) and matted.points is None
+    assert np.array_equal(matted.background, color)
 
     translucency = {}  # mean 1 - opacity on the product's pixels of the held-out frames
     for weight in (0.0, 0.5):
         config = DynamicTrainConfig(**TINY, occupancy_warmup=30, occupancy_every=30, occupancy_times=4,
                                     deformation=DeformationFieldConfig(hidden=32, position_frequencies=4, time_frequencies=3),
-                                    matte=True, matte_colour=tuple(colour), matte_alpha=weight, background="constant")
+                                    matte=True, matte_color=tuple(color), matte_alpha=weight, background="constant")
         trainer = DynamicTrainer(matted, config, train, log=lambda r: None)
         trainer.fit()
         translucency[weight] = np.mean([1 - render_image_deformed(
@@ -263,4 +263,4 @@ def test_matte_isolates_the_product_and_its_alpha_loss_makes_it_opaque(clip):
 
     bare = replace(scene, masks=None, mask_classes={})
     with pytest.raises(VitrinaError, match="--matte needs label maps"):
-        matte_scene(bare, labels, colour, "clip")
+        matte_scene(bare, labels, color, "clip")

@@ -1,5 +1,5 @@
-"""GLB / PLY export: an analytic field (a sphere with a colour gradient) exported from a run and from
-its baked asset, loaded back with trimesh, checked against the sphere's radius and colours."""
+"""GLB / PLY export: an analytic field (a sphere with a color gradient) exported from a run and from
+its baked asset, loaded back with trimesh, checked against the sphere's radius and colors."""
 import json
 
 import numpy as np
@@ -17,8 +17,8 @@ RADIUS = 0.5  # scene units
 RES = 48  # field vertices per axis over [-1, 1]^3: a vertex every 0.0426
 
 
-def colour_of(points: np.ndarray) -> np.ndarray:
-    """The field's colour at ``points (P, 3)``: red grows with x, blue falls with z."""
+def color_of(points: np.ndarray) -> np.ndarray:
+    """The field's color at ``points (P, 3)``: red grows with x, blue falls with z."""
     x, z = points[:, 0], points[:, 2]
     return np.stack([0.2 + 0.3 * (x + 1), np.full_like(x, 0.5), 0.8 - 0.3 * (z + 1)], -1)
 
@@ -32,10 +32,10 @@ def sphere(tmp_path_factory):
     points = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).reshape(-1, 3)
     sigma = 200.0 / (1.0 + np.exp((np.linalg.norm(points, axis=1) - RADIUS) / 0.015)) + 1e-4
     raw = np.log(np.expm1(sigma)) - field.config.density_shift  # softplus(raw + shift) = sigma
-    rgb = colour_of(points)
+    rgb = color_of(points)
     with torch.no_grad():
         field.density.copy_(torch.from_numpy(raw[:, None]).float())
-        field.colour.copy_(torch.from_numpy(np.log(rgb / (1 - rgb))).float())
+        field.color.copy_(torch.from_numpy(np.log(rgb / (1 - rgb))).float())
     path = save_field(root / "field.pt", field, None, {"background": torch.ones(3)})
     asset = root / "sphere.vitrina"
     bake_run(path, asset, preset("pico4", resolution=64, check_views=2, check_size=48), log=lambda *_: None)
@@ -43,7 +43,7 @@ def sphere(tmp_path_factory):
 
 
 @pytest.mark.parametrize("source", ["run", "asset"])
-def test_glb_loads_in_trimesh_with_the_sphere_and_its_colours(sphere, source, tmp_path):
+def test_glb_loads_in_trimesh_with_the_sphere_and_its_colors(sphere, source, tmp_path):
     path = sphere[0] if source == "run" else sphere[1]
     out = tmp_path / "sphere.glb"
     report = export(path, out, ExportConfig(format="glb", faces=3000), log=lambda *_: None)
@@ -53,12 +53,12 @@ def test_glb_loads_in_trimesh_with_the_sphere_and_its_colours(sphere, source, tm
     assert np.allclose(np.asarray(mesh.vertices)[:, 1], vertices[:, 2])  # what was up is +y in the file
     radius = np.linalg.norm(vertices, axis=1)
     assert abs(radius.mean() - RADIUS) < 0.003 and np.abs(radius - RADIUS).max() < 0.02
-    colours = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
-    error = np.abs(colours - colour_of(vertices)).mean()
+    colors = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
+    error = np.abs(colors - color_of(vertices)).mean()
     assert error < (0.005 if source == "run" else 0.01)  # the asset adds 5-6-5 quantization and a coarser grid
 
 
-def test_ply_points_are_inside_the_sphere_with_its_colours(sphere, tmp_path):
+def test_ply_points_are_inside_the_sphere_with_its_colors(sphere, tmp_path):
     out = tmp_path / "sphere.ply"
     report = export(sphere[1], out, ExportConfig(format="ply"), log=lambda *_: None)
     cloud = trimesh.load(out)
@@ -68,7 +68,7 @@ def test_ply_points_are_inside_the_sphere_with_its_colours(sphere, tmp_path):
     assert np.linalg.norm(points, axis=1).max() < RADIUS + spacing
     # every voxel of the solid ball's interior is there: the count matches its volume in voxels
     assert len(points) == pytest.approx(4 / 3 * np.pi * RADIUS ** 3 / spacing ** 3, rel=0.02)
-    assert np.abs(np.asarray(cloud.colors)[:, :3] / 255.0 - colour_of(points)).mean() < 0.01
+    assert np.abs(np.asarray(cloud.colors)[:, :3] / 255.0 - color_of(points)).mean() < 0.01
 
 
 def test_cli_export_refuses_overwrite_and_bad_names(sphere, tmp_path, capsys):

@@ -24,13 +24,13 @@ def test_upsample_keeps_the_function():
     field = GridField(GridFieldConfig(resolution=8, sh_degree=1), [[-1.0] * 3, [1.0] * 3])
     with torch.no_grad():
         field.density.copy_(torch.randn_like(field.density))
-        field.colour.copy_(torch.randn_like(field.colour))
+        field.color.copy_(torch.randn_like(field.color))
     pts = torch.rand(300, 3) * 2 - 1
     dirs = torch.nn.functional.normalize(torch.randn(300, 3), dim=-1)
     before = field.query(pts, dirs)
     field.upsample(15)  # 8 -> 15 vertices: every old vertex survives, new ones interpolate linearly
     after = field.query(pts, dirs)
-    assert field.colour.shape == (15 ** 3, 12) and field.density.shape == (15 ** 3, 1)
+    assert field.color.shape == (15 ** 3, 12) and field.density.shape == (15 ** 3, 1)
     torch.testing.assert_close(before[0], after[0], atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(before[1], after[1], atol=1e-4, rtol=1e-4)
 
@@ -42,12 +42,12 @@ def test_checkpoint_round_trip_is_exact(tmp_path):
     field = GridField(GridFieldConfig(resolution=10, sh_degree=1), [[-1.0, -2, -1], [1.0, 2, 1]])
     with torch.no_grad():
         field.density.normal_()
-        field.colour.normal_()
+        field.color.normal_()
     occ = OccupancyGrid(field.box, 4, torch.rand(4, 4, 4) > 0.5)
     save_field(tmp_path / "run" / "checkpoints" / "field.pt", field, occ, {"step": 7})
     loaded, occ2, extra = load_field(tmp_path / "run")
     assert extra == {"step": 7} and loaded.config == field.config and loaded.resolution == 10
-    assert torch.equal(loaded.density, field.density) and torch.equal(loaded.colour, field.colour)
+    assert torch.equal(loaded.density, field.density) and torch.equal(loaded.color, field.color)
     assert torch.equal(occ2.occupied, occ.occupied) and torch.equal(loaded.box, field.box)
 
 
@@ -57,7 +57,7 @@ def test_resample_into_a_smaller_box_keeps_the_function():
         x = torch.linspace(-1, 1, 9)
         xyz = torch.stack(torch.meshgrid(x, x, x, indexing="ij"), -1).view(-1, 3)
         field.density.copy_((xyz @ torch.tensor([[0.5], [-1.0], [2.0]])) + 1.0)
-        field.colour.copy_(xyz * torch.tensor([1.0, 2.0, -1.5]))
+        field.color.copy_(xyz * torch.tensor([1.0, 2.0, -1.5]))
     inner = torch.tensor([[-0.3, -0.5, 0.0], [0.6, 0.2, 0.9]])
     pts = inner[0] + torch.rand(400, 3) * (inner[1] - inner[0])
     before = field.query(pts)
@@ -99,7 +99,7 @@ def test_sparse_grid_is_the_dense_grid_with_empty_vertices_and_checkpoints_round
     sparse, dense, keep = sparse_and_masked_dense(sh_degree=1)
     assert sparse.sparse and len(sparse.density) == int(keep.sum()) + 1 < 0.4 * len(dense.density)
     torch.testing.assert_close(sparse.densified().density, dense.density, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(sparse.densified().colour, dense.colour, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(sparse.densified().color, dense.color, atol=1e-5, rtol=1e-5)
     pts = torch.rand(2000, 3) * 2 - 1
     dirs = torch.nn.functional.normalize(torch.randn(2000, 3), dim=-1)
     for a, b in zip(sparse.query(pts, dirs), dense.query(pts, dirs)):
@@ -108,7 +108,7 @@ def test_sparse_grid_is_the_dense_grid_with_empty_vertices_and_checkpoints_round
     save_field(tmp_path / "field.pt", sparse)
     again = load_field(tmp_path / "field.pt", sparse=True)[0]
     assert torch.equal(again.index, sparse.index) and torch.equal(again.density, sparse.density)
-    assert torch.equal(again.colour, sparse.colour) and torch.equal(again.vertices, keep.nonzero()[:, 0])
+    assert torch.equal(again.color, sparse.color) and torch.equal(again.vertices, keep.nonzero()[:, 0])
     as_dense = load_field(tmp_path / "field.pt")[0]  # what bake, export and eval read
     assert not as_dense.sparse and torch.equal(as_dense.density, sparse.densified().density)
 
@@ -119,7 +119,7 @@ def test_sparse_resample_keeps_the_function_where_it_keeps_vertices():
         x = torch.linspace(-1, 1, 9)
         xyz = torch.stack(torch.meshgrid(x, x, x, indexing="ij"), -1).view(-1, 3)
         field.density.copy_((xyz @ torch.tensor([[0.5], [-1.0], [2.0]])) + 1.0)
-        field.colour.copy_(xyz * torch.tensor([1.0, 2.0, -1.5]))
+        field.color.copy_(xyz * torch.tensor([1.0, 2.0, -1.5]))
     ticks = torch.linspace(-1, 1, 17)
     fine = torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3)
     keep = fine[:, 0] > -0.2
@@ -151,9 +151,9 @@ def test_sparse_tv_is_the_dense_tv_of_the_allocated_pairs_in_expectation():
     dense = torch.randn(r ** 3, 3)
     field = GridField(GridFieldConfig(resolution=r), [[-1.0] * 3, [1.0] * 3])
     with torch.no_grad():
-        field.colour = torch.nn.Parameter(dense.clone())
+        field.color = torch.nn.Parameter(dense.clone())
         field.resample(field.box, r, keep)
-    rows = field.colour
+    rows = field.color
     generator = torch.Generator().manual_seed(0)
     losses = [add_tv_grad(rows, r, 2000, weight, generator, field.index, field.vertices) for _ in range(300)]
     reference = torch.nn.Parameter(dense.clone())

@@ -67,7 +67,7 @@ def _ndc_field(ndc, seed=0):
     field = GridField(GridFieldConfig(), torch.tensor([[-1.2, -1.2, -1.0], [1.2, 1.2, 1.0]]), resolution=24)
     with torch.no_grad():
         field.density.copy_(torch.rand(field.density.shape, generator=gen) * 8)
-        field.colour.copy_(torch.randn(field.colour.shape, generator=gen))
+        field.color.copy_(torch.randn(field.color.shape, generator=gen))
     field.ndc = ndc
     return field
 

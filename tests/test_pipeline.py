@@ -51,7 +51,7 @@ def test_demo_report_numbers(demo_out):
     scene = load(demo_out / "scene")
     holdout = json.loads((demo_out / "run" / "config.json").read_text())["holdout_frames"]
     assert holdout == list(range(0, len(scene), 8)) and report["training"]["holdout_frames"] == len(holdout)
-    # held-out PSNR beats the best constant image (the mean colour of each photo) by a clear margin
+    # held-out PSNR beats the best constant image (the mean color of each photo) by a clear margin
     constant = np.mean([psnr(np.broadcast_to(scene.load_image(i).mean((0, 1)), scene.load_image(i).shape),
                              scene.load_image(i)) for i in holdout])
     field_psnr = report["held_out"]["field"]["psnr"]
@@ -111,8 +111,8 @@ def test_exports_of_the_demo_asset_fit_the_scene_and_the_field(demo_out, tmp_pat
 
     with torch.no_grad():
         expected = field.query_rgb(torch.from_numpy(vertices.astype(np.float32))).numpy()
-    colours = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
-    assert np.median(np.abs(colours - expected).mean(1)) < 0.03
+    colors = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
+    assert np.median(np.abs(colors - expected).mean(1)) < 0.03
 
 
 def test_failing_stage_is_one_line(tmp_path, capsys):

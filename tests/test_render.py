@@ -77,7 +77,7 @@ def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree, saved
     field = GridField(GridFieldConfig(resolution=24, sh_degree=sh_degree), box)
     with torch.no_grad():
         field.density.copy_(torch.randn_like(field.density) * 3 + 2)
-        field.colour.copy_(torch.randn_like(field.colour))
+        field.color.copy_(torch.randn_like(field.color))
     occupancy = OccupancyGrid(box, 8, torch.rand(8, 8, 8) > 0.3)
     o, d = random_rays(300, seed=3)
     o = o * 1.5
@@ -91,7 +91,7 @@ def test_fused_kernel_matches_pytorch_path_values_and_gradients(sh_degree, saved
         loss = loss + 2.0 * out["distortion"].sum()
         loss.backward()
         results.append((out["rgb"], out["depth"], out["opacity"], out["distortion"], field.density.grad.clone(),
-                        field.colour.grad.clone(), background.grad.clone(), out["samples_per_ray"]))
+                        field.color.grad.clone(), background.grad.clone(), out["samples_per_ray"]))
     slow, fast = results
     assert slow[3].max() > 0.01
     for a, b in zip(slow[:7], fast[:7]):
@@ -110,7 +110,7 @@ def test_kept_gradient_buffers_give_each_backward_its_own_gradient():
     field = GridField(GridFieldConfig(resolution=24), box)
     with torch.no_grad():
         field.density.copy_(torch.randn_like(field.density) * 3 + 2)
-        field.colour.copy_(torch.randn_like(field.colour))
+        field.color.copy_(torch.randn_like(field.color))
     kept = GradientBuffers()
 
     def gradients(seed, buffers):
@@ -118,7 +118,7 @@ def test_kept_gradient_buffers_give_each_backward_its_own_gradient():
         o, d = random_rays(200, seed=seed)
         out = render_rays_fused(field, o * 1.5, d, 0.03, None, torch.ones(3), gradient_buffers=buffers)
         (out["rgb"].sum() + out["opacity"].sum()).backward()
-        return field.density.grad.clone(), field.colour.grad.clone()
+        return field.density.grad.clone(), field.color.grad.clone()
 
     for seed in (1, 2, 3):
         if seed == 3:
@@ -150,7 +150,7 @@ def test_fused_kernel_on_a_sparse_grid_is_the_dense_one_with_empty_vertices(sh_d
         torch.testing.assert_close(results[0][key], results[1][key], atol=2e-5, rtol=1e-4)
     assert results[1]["opacity"].max() > 0.5 and results[1]["opacity"].min() < 0.1
     rows = sparse.vertices
-    for a, b in ((sparse.density.grad, dense.density.grad), (sparse.colour.grad, dense.colour.grad)):
+    for a, b in ((sparse.density.grad, dense.density.grad), (sparse.color.grad, dense.color.grad)):
         assert torch.all(a[0] == 0) and b[rows].abs().max() > 0
         torch.testing.assert_close(a[1:], b[rows], atol=2e-5, rtol=1e-4)
     # and the PyTorch path (trilinear through the index) renders the sparse grid the same

@@ -26,7 +26,7 @@ def random_deformed(sh_degree=0, appearance=True, only_region=False, seed=0) -> 
         t = torch.linspace(-1, 1, 16)
         radius = torch.stack(torch.meshgrid(t, t, t, indexing="ij"), -1).norm(dim=-1).reshape(-1, 1)
         canonical.density.copy_(torch.randn_like(canonical.density) * 2 + torch.where(radius < 0.6, 14.0, 0.0))
-        canonical.colour.normal_()
+        canonical.color.normal_()
         for p in deformation.parameters():
             p.normal_(0, 0.2)  # displacements up to ~4 voxels; 0.3 saturates the tanh
     region = DynamicRegion(REGION_BOX, 4, torch.rand(4, 4, 4) > 0.2)
@@ -84,7 +84,7 @@ def test_fast_path_matches_joint_renderer_values_and_gradients(sh_degree):
     for key in ("rgb", "depth", "opacity"):
         torch.testing.assert_close(fast[key].detach(), slow[key].detach(), atol=3e-5, rtol=1e-5)
     assert fast["samples_per_ray"] == pytest.approx(slow["samples_per_ray"]) and slow["samples_per_ray"] > 5
-    assert {"canonical.density", "canonical.colour", "deformation.mlp.0.weight", "appearance.logits"} <= set(slow_grads)
+    assert {"canonical.density", "canonical.color", "deformation.mlp.0.weight", "appearance.logits"} <= set(slow_grads)
     assert_grads_close(fast_grads, slow_grads)
     torch.testing.assert_close(fast_bg, slow_bg, atol=2e-5, rtol=1e-4)
     opacity = slow["opacity"].detach()

@@ -1,7 +1,7 @@
 """Gaussian-splat export (`vitrina export --format splat`): the file is the standard 3DGS PLY, and a
 maintained splat renderer (Spark on three.js, from npm by tests/splat's lockfile, in the viewer tests'
 headless Chromium) draws it from the player's camera close to the player's own image; a glossy asset's
-view-dependent colour survives as degree-1 spherical harmonics."""
+view-dependent color survives as degree-1 spherical harmonics."""
 import base64
 import gzip
 import io
@@ -45,7 +45,7 @@ def npm_packages() -> Path:
 
 @pytest.fixture(scope="module")
 def glossy_asset(tmp_path_factory) -> Path:
-    """A baked analytic field with view-dependent colour (the viewer tests' glossy field)."""
+    """A baked analytic field with view-dependent color (the viewer tests' glossy field)."""
     from _fields import glossy_field
 
     result = bake(glossy_field(40), BakeConfig(resolution=64, samples=4, check_views=2, check_size=48, levels=2),
@@ -104,8 +104,8 @@ def test_splat_ply_is_the_standard_3dgs_layout(glossy_asset, tmp_path):
     assert opacity.min() >= 0.02 - 1e-6 and opacity.max() <= 0.995 + 1e-6
     np.testing.assert_allclose(np.exp(data["scale_0"]), SCALE_PER_VOXEL * level.voxel_size, rtol=1e-5)
     assert (data["rot_0"] == 1).all() and (data["rot_1"] == 0).all()
-    colour = 0.5 + SH_C0 * np.stack([data[f"f_dc_{k}"] for k in range(3)], -1)
-    assert colour.min() >= 0.0 and colour.max() <= 1.0
+    color = 0.5 + SH_C0 * np.stack([data[f"f_dc_{k}"] for k in range(3)], -1)
+    assert color.min() >= 0.0 and color.max() <= 1.0
     # --max-splats: the asset's coarser level first (merged voxels), then the faintest dropped
     small = export(glossy_asset, tmp_path / "small.ply", ExportConfig(format="splat", max_splats=report["splats"] // 4),
                    log=lambda *_: None)
@@ -134,7 +134,7 @@ def test_spark_renders_the_export_as_the_player_draws_the_asset(browser, npm_pac
         assert stable  # the sort had settled: two frames alike
         assert object_fraction(image, asset.background) > 0.05
         scores.append((psnr(image, reference), psnr(image, diffuse_player.render(cams, i)["rgb"])))
-    # measured 26.1 and 25.0 dB (the diffuse colour alone: 18.7 and 17.8); Spark against the player's
+    # measured 26.1 and 25.0 dB (the diffuse color alone: 18.7 and 17.8); Spark against the player's
     # diffuse image of the same asset: lower, so the SH terms carry the highlights the player draws
     assert all(own >= 24.0 for own, _ in scores) and np.mean([own for own, _ in scores]) >= 25.0, scores
     assert all(own > diffuse + 1.0 for own, diffuse in scores), scores  # measured 4.0 and 1.5 dB closer

@@ -209,7 +209,7 @@ def test_specular_highlight_only_on_product():
     matte = render_views(dataclasses.replace(cfg, specular=0.0), cams)
     diff = np.abs(shiny.images - matte.images).max(-1)
     assert diff[shiny.masks == PRODUCT].max() > 0.2
-    # Away from the product's silhouette (anti-aliased pixels mix in product colour) nothing changes.
+    # Away from the product's silhouette (anti-aliased pixels mix in product color) nothing changes.
     far = _eroded(shiny.masks != PRODUCT, 1)
     assert diff[far].max() < 1e-6
 

@@ -93,12 +93,12 @@ def test_loss_phases_and_learning_rate_schedule(small_scene):
     trainer.train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
     assert lrs[id(trainer.field.density)] == pytest.approx(1.5 * 0.9)  # density moves 15x faster
-    assert lrs[id(trainer.field.colour)] == pytest.approx(0.1 * 0.9)
-    # view-dependent colour moves at a quarter of the rate; an environment map keeps lr
+    assert lrs[id(trainer.field.color)] == pytest.approx(0.1 * 0.9)
+    # view-dependent color moves at a quarter of the rate; an environment map keeps lr
     trainer = _trainer(small_scene, init_from_points=False, background="envmap", field=GridFieldConfig(sh_degree=1))
     trainer.train_step(trainer.learning_rate(0.5), 0.5)
     lrs = {id(p): g["lr"] for g in trainer.optimizer.param_groups for p in g["params"]}
-    assert lrs[id(trainer.field.colour)] == pytest.approx(0.025 * 0.9)
+    assert lrs[id(trainer.field.color)] == pytest.approx(0.025 * 0.9)
     assert lrs[id(trainer.field.density)] == pytest.approx(1.5 * 0.9)
     assert all(lrs[id(p)] == pytest.approx(0.1 * 0.9) for p in trainer.envmap.parameters())
 
@@ -217,9 +217,9 @@ def test_forward_facing_capture_keeps_the_box_off_the_cameras_and_the_entropy_of
     assert _trainer(small_scene, opacity_entropy=0.2).opacity_entropy == 0.2  # set by hand: kept
 
 
-def test_view_dependent_colour_fits_the_glossy_dtu_skull(data_dir):
+def test_view_dependent_color_fits_the_glossy_dtu_skull(data_dir):
     """``--sh-degree 1`` on DTU at 200x150, 20 views, 800 steps: held-out views inside the mask beat RGB
-    colour by > 1 dB (measured 19.83 -> 22.20), the training views too (21.09 -> 23.87)."""
+    color by > 1 dB (measured 19.83 -> 22.20), the training views too (21.09 -> 23.87)."""
     from vitrina.datasets import load
 
     scene = load(data_dir / "dtu_scan65_800").downscaled(4)
@@ -247,8 +247,8 @@ def test_convergence_waits_for_the_last_growth_stage(small_scene):
     assert fit["converged_at"] == 140 and fit["steps"] == 147  # the stage began at step 100: two windows after it
 
 
-def test_alpha_loss_keeps_background_coloured_matter_out_of_new_views(data_dir, small_scene):
-    """RGBA captures: matter the colour of the background costs no photometric error where the training
+def test_alpha_loss_keeps_background_colored_matter_out_of_new_views(data_dir, small_scene):
+    """RGBA captures: matter the color of the background costs no photometric error where the training
     views see it against the background, so new views show it (lego-20 at 400 px: a white blob in front of
     the loader); the opacity-vs-alpha term of L_app makes it cost. lego-20 at 100x100, 600 steps: on the
     held-out views' transparent pixels mean opacity 0.0081 without the term, 0.0014 with it; mean

@@ -89,7 +89,7 @@ def test_dynamic_run_interrupts_and_resumes(data_dir, tmp_path, monkeypatch):
                   log=lambda *_: None)
     monkeypatch.undo()
     saved = json.loads((run / "config.json").read_text())
-    assert saved["kind"] == "dynamic" and saved["resolved"]["tv_colour"] == {"value": 6e-3, "why": "configured"}
+    assert saved["kind"] == "dynamic" and saved["resolved"]["tv_color"] == {"value": 6e-3, "why": "configured"}
     torch = __import__("torch")
     field = torch.load(run / "checkpoints" / "field.pt", weights_only=False)
     assert field["extra"]["step"] == 25 and field["extra"]["dynamic"]["deformation"]

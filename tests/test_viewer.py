@@ -140,8 +140,8 @@ def test_page_renders_the_players_image(browser, lego_asset):
     assert 0.8 * 1000 / 90 <= costs.min() and costs.max() <= 1.15 * 1000 / 90
 
 
-def test_page_renders_view_dependent_colour_as_the_player(browser, tmp_path):
-    """An asset with view-dependent colour (a glossy analytic field): the shader's image is the player's,
+def test_page_renders_view_dependent_color_as_the_player(browser, tmp_path):
+    """An asset with view-dependent color (a glossy analytic field): the shader's image is the player's,
     and far from the player's image of the same asset without its view vectors."""
     from _fields import glossy_field
 
@@ -255,7 +255,7 @@ def test_unknown_object_kinds_are_listed_not_drawn(browser, lego_asset, tmp_path
 
 
 def analytic_level(fn, box, resolution: int, k: int, brick: int = 8):
-    """Level k of a bake at ``resolution`` of the density / colour function ``fn(points) -> (sigma, rgb)``
+    """Level k of a bake at ``resolution`` of the density / color function ``fn(points) -> (sigma, rgb)``
     over ``box``, sampled at the voxel centres, empty bricks dropped, quantized as the bake does."""
     vs, origin, dims, bricks = level_grid(np.asarray(box, np.float64), resolution, k, brick)
     n = np.array(bricks) * brick
@@ -304,7 +304,7 @@ def dynamic_asset(tmp_path_factory) -> Path:
     of 2 levels (32^3, 16^3; the LOD band lies across the object from the test camera) and a spinner
     (one canonical level, so static level 1 reads canonical level 0) placed by a similarity (scale 0.75,
     25 degrees about z, a shift), 5 keyframes of displacement grids (7^3: turning 0 -> 1.4 rad and back
-    about z while bobbing), colour gains per keyframe, a region grid that cuts the ball's top off, and
+    about z while bobbing), color gains per keyframe, a region grid that cuts the ball's top off, and
     loop_hz 0.5 (a 2 s clip)."""
     box = ((-1.0,) * 3, (1.0,) * 3)
     static = StaticObject([analytic_level(_stand, box, 32, k) for k in range(2)], [(2.9, 3.5)])

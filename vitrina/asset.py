@@ -6,9 +6,9 @@
     chunk 2  uint32 8 | "CRC\\0" | uint32 CRC-32 of chunk 0's data | of chunk 1's  (version 2; none in 1)
 
 A static object is a list of LOD levels; each level is a sparse brick grid: an ``int32`` indirection
-grid over the level's bricks (-1: empty brick) and a pool of bricks, colour packed 5-6-5 (or any
+grid over the level's bricks (-1: empty brick) and a pool of bricks, color packed 5-6-5 (or any
 ``rgb_bits``) into ``uint16`` with per-channel min/max, density in ``uint8`` after a gamma curve,
-and optionally view-dependent colour (nine ``uint8`` coefficients per voxel).
+and optionally view-dependent color (nine ``uint8`` coefficients per voxel).
 The reader trusts nothing: magic, version, checksums, every length, offset, type and range is checked
 before an array is touched (arrays are views into the file's bytes, each length-checked first, so no
 declared size can make it allocate), and any failure is one :class:`~vitrina.errors.VitrinaError` line.
@@ -38,7 +38,7 @@ MAX_FILE_BYTES = 2 ** 32  # the header's uint32 total length
 ALIGN = 16  # every buffer view and the BIN data start on 16 bytes: typed-array views need no copy
 MAX_DIM = 4096  # voxels per axis of one level; bounds the work of a ray (and of a corrupt file)
 MAX_LEVELS = 8
-VIEW_COEFFICIENTS = 9  # view-dependent colour: a 3-vector per colour channel
+VIEW_COEFFICIENTS = 9  # view-dependent color: a 3-vector per color channel
 MAX_VIEW = 1e3  # |coefficient| bound (logit units per unit of direction)
 _HEADER = struct.Struct("<4sII")
 _CHUNK = struct.Struct("<I4s")
@@ -69,8 +69,8 @@ class QuantizedLevel:
     density_gamma: float = 0.8
     density_min: float = 0.0  # per scene unit
     density_max: float = 1.0
-    # optional view-dependent colour: ``(N, B, B, B, 9)`` uint8, per channel a 3-vector a_c decoded per
-    # coefficient ``min + q / 255 * (max - min)``; colour_c(d) = sigmoid(logit(diffuse_c) + a_c . d)
+    # optional view-dependent color: ``(N, B, B, B, 9)`` uint8, per channel a 3-vector a_c decoded per
+    # coefficient ``min + q / 255 * (max - min)``; color_c(d) = sigmoid(logit(diffuse_c) + a_c . d)
     view: np.ndarray | None = None
     view_min: tuple[float, ...] = ()
     view_max: tuple[float, ...] = ()
@@ -108,7 +108,7 @@ class Deformation:
     ``displacement: (K, DX, DY, DZ, 3)`` uint8, vertex (i, j, k) at ``box[0] + (i, j, k) / (dims - 1) *
     (box[1] - box[0])``, decoded per axis ``min + q / 255 * (max - min)``. ``region: (GX, GY, GZ)`` uint8
     cells over ``region_box`` (1: Δ applies, the object exists there; 0: it does not). ``gain: (K, 3)``
-    colour multipliers per keyframe, or None.
+    color multipliers per keyframe, or None.
     """
 
     box: tuple[tuple[float, float, float], tuple[float, float, float]]
@@ -351,7 +351,7 @@ def _level(d, binary: memoryview, views: list, box: np.ndarray, where: str) -> Q
     rgb = _array(binary, views, g("rgb"), "u2", (n, b, b, b), f"{where}.rgb")
     density = _array(binary, views, g("density"), "u1", (n, b, b, b), f"{where}.density")
     view, view_min, view_max = None, (), ()
-    if "view" in d:  # optional: view-dependent colour
+    if "view" in d:  # optional: view-dependent color
         view_min = _vec(g("view_min"), VIEW_COEFFICIENTS, f"{where}.view_min", -MAX_VIEW, MAX_VIEW)
         view_max = _vec(g("view_max"), VIEW_COEFFICIENTS, f"{where}.view_max", -MAX_VIEW, MAX_VIEW)
         if any(a > c for a, c in zip(view_min, view_max)):
@@ -397,7 +397,7 @@ def _dynamic(d, binary: memoryview, views: list, where: str) -> DynamicObject:
     box = _box(_key(d, "box", where), f"{where}.box")
     canonical = _static(d, binary, views, box, where)  # the same levels, transform and bands as a static object
     if any(level.view is not None for level in canonical.levels):
-        raise _Bad(f"{where}: a dynamic object's levels cannot have view-dependent colour")
+        raise _Bad(f"{where}: a dynamic object's levels cannot have view-dependent color")
     time_range = _vec(_key(d, "time_range", where), 2, f"{where}.time_range")
     if time_range[1] <= time_range[0]:
         raise _Bad(f"{where}.time_range must be increasing")
@@ -521,7 +521,7 @@ def _parse(data: memoryview) -> Asset:
     if static is None:
         raise _Bad("no static object")
     if dynamic and any(level.view is not None for level in static.levels):
-        raise _Bad("view-dependent colour and dynamic objects in one asset: not supported (re-bake)")
+        raise _Bad("view-dependent color and dynamic objects in one asset: not supported (re-bake)")
     lod, bake = doc.get("lod", {}), doc.get("bake", {})
     if not isinstance(lod, dict) or not isinstance(bake, dict):
         raise _Bad("lod and bake must be JSON objects")

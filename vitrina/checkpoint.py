@@ -28,7 +28,7 @@ def _field_state(field: GridField, occupancy: OccupancyGrid | None, extra: dict 
         "box": field.box.clone(),
         "resolution": field.resolution,
         "density": field.density.detach().clone(),
-        "colour": field.colour.detach().clone(),
+        "color": field.color.detach().clone(),
         "index": None if field.index is None else field.index.clone(),
         "ndc": None if field.ndc is None else field.ndc.state_dict(),
         "occupancy": None if occupancy is None else occupancy.occupied.clone(),
@@ -107,7 +107,7 @@ def load_field(path: Path, sparse: bool = False, world_space: str | None = None)
     if (index is not None and index.shape != (r ** 3,)) or state["density"].shape[0] != rows:
         raise VitrinaError(f"{path} is damaged: its tensors do not fit a {r}^3 grid")
     field = GridField.from_tensors(GridFieldConfig(**state["config"]), state["box"], r, state["density"],
-                                   state["colour"], index, NDC.from_state(state.get("ndc")))
+                                   state["color" if "color" in state else "colour"], index, NDC.from_state(state.get("ndc")))
     if world_space and field.ndc is not None:
         raise VitrinaError(f"{path} holds a forward-facing capture's field in normalised device coordinates, "
                            f"which cannot {world_space}: its voxels are not boxes in the world (train with --no-ndc)")

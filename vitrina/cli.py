@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a forward-facing capture's field in world space instead of normalised device coordinates "
                             "(slower and less sharp, but bake, export and compose need it; see README)")
     train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
-                       help="1: view-dependent colour (degree-1 spherical harmonics; ~1.8x a step). It pays on glossy "
+                       help="1: view-dependent color (degree-1 spherical harmonics; ~1.8x a step). It pays on glossy "
                             "products (DTU's skull: +2 dB) and loses elsewhere; the asset keeps it (see README)")
     train.add_argument("--priors", default="init,poisson", metavar="LIST",
                        help="priors to use: a comma list of init (start from the points), poisson (densify them), "
@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="--dynamic: deformation over the whole scene box (the ablation of the local region)")
     train.add_argument("--matte", action="store_true",
                        help="--dynamic: train on the product alone (the rest of each frame, by its label maps, "
-                            "becomes one constant colour): for a product that vitrina compose places in another scene")
+                            "becomes one constant color): for a product that vitrina compose places in another scene")
     train.add_argument("--no-time-loss", action="store_true", help="--dynamic: without L_time (ablation)")
     train.add_argument("--image-scale", type=float, default=1.0,
                        help="--dynamic: resize images on load, e.g. 0.5 for D-NeRF's 800 px (default 1)")
@@ -230,7 +230,7 @@ def _compose_parser(verbs) -> None:
     compose.add_argument("dynamic_run", type=Path, help="a run folder trained with --dynamic (the product)")
     compose.add_argument("--markers", type=Path, required=True, help="corresponding points of both captures (JSON)")
     compose.add_argument("-o", "--out", type=Path, required=True, help="composition folder to write")
-    compose.add_argument("--blend", type=float, help="the paper's fixed colour blend (0.95) instead of density weighting")
+    compose.add_argument("--blend", type=float, help="the paper's fixed color blend (0.95) instead of density weighting")
     compose.add_argument("--threshold", type=float,
                          help="RANSAC inlier distance, static scene units (default: 1%% of the markers' extent)")
     compose.add_argument("--overwrite", action="store_true", help="replace an existing composition folder")
@@ -274,7 +274,7 @@ def _bake_render_parsers(verbs) -> None:
     bake.add_argument("--lod-distances", type=float, nargs="+", metavar="D",
                       help="LOD switch distances, scene units (default: from eq. 6 and the voxel size)")
     bake.add_argument("--diffuse-only", action="store_true",
-                      help="bake one colour per voxel even from a view-dependent field (--sh-degree 1): an asset "
+                      help="bake one color per voxel even from a view-dependent field (--sh-degree 1): an asset "
                            "about a quarter the size, without highlights")
     bake.add_argument("--overwrite", action="store_true", help="replace an asset vitrina wrote")
     bake.add_argument("--max-memory", metavar="SIZE", help="refuse a bake needing more (default: half the RAM)")
@@ -384,7 +384,7 @@ def _publish_parser(verbs) -> None:
     publish.add_argument("--poster", action="store_true",
                          help="show the poster and load the 3D view only on a click (default: load at once)")
     publish.add_argument("--autorotate", action="store_true", help="turn the product slowly until the visitor moves it")
-    publish.add_argument("--background", metavar="COLOUR", help="background as #rrggbb or r,g,b in [0, 1] "
+    publish.add_argument("--background", metavar="COLOR", help="background as #rrggbb or r,g,b in [0, 1] "
                                                                 "(default: the asset's)")
     publish.add_argument("--overwrite", action="store_true", help="replace a site folder vitrina wrote")
     publish.add_argument("--max-memory", metavar="SIZE", help="refuse a poster render needing more (default: half the RAM)")

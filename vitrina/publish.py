@@ -41,7 +41,7 @@ def parse_background(text: str | None) -> list[float] | None:
     except ValueError:
         values = []
     if len(values) != 3 or not all(0.0 <= v <= 1.0 for v in values):
-        raise VitrinaError(f"--background {text}: give a colour as #rrggbb or r,g,b in [0, 1]")
+        raise VitrinaError(f"--background {text}: give a color as #rrggbb or r,g,b in [0, 1]")
     return values
 
 
@@ -117,7 +117,7 @@ URL options (add to the page's URL, e.g. index.html?autorotate=1&ui=0&scale=0.5)
   scale=0.5      render at a fixed share of the resolution (0.05 to 1; default: adapt to the frame rate)
   play=0         do not play the moving parts from the start (this page plays them: play=1)
   poster=1       show the poster and load the 3D view only on a click (saves the visitor's bandwidth)
-  background=ffffff  background colour, hex (or r,g,b in 0..1)
+  background=ffffff  background color, hex (or r,g,b in 0..1)
 This page's defaults: {defaults}.
 
 Events (for analytics): the page fires DOM events on its window, and when it is inside an <iframe>
@@ -166,7 +166,7 @@ def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool 
     from vitrina.viewer.server import page_cannot_draw
 
     asset_path, out = Path(asset_path), Path(out)
-    colour = parse_background(background)
+    color = parse_background(background)
     check_folder(out, "site", overwrite, inputs=[asset_path])
     asset = read_asset(asset_path)
     problem = page_cannot_draw(asset)
@@ -178,10 +178,10 @@ def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool 
     if not title.strip():
         raise VitrinaError("--title is empty: give the product's name")
     start = time.perf_counter()
-    image = poster_image(asset, colour)
+    image = poster_image(asset, color)
     poster_s = time.perf_counter() - start
     config = {"hud": False, "play": True, "autorotate": autorotate, "poster": poster, "posterImage": "poster.png",
-              "background": colour}
+              "background": color}
     make_folder(out, "site", replace=True)
     files = page_files()
     for source in files:
@@ -197,7 +197,7 @@ def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool 
     atomic_text(out / "index.html", index)
     shown = {k: config[k] for k in ("autorotate", "poster", "play")}
     defaults = ", ".join(f"{k}={int(v)}" for k, v in shown.items()) + ", hud=0" + \
-        (f", background={'%02x%02x%02x' % tuple(round(c * 255) for c in colour)}" if colour else "")
+        (f", background={'%02x%02x%02x' % tuple(round(c * 255) for c in color)}" if color else "")
 
     def folder_bytes() -> int:
         return sum(p.stat().st_size for p in out.iterdir() if p.is_file())

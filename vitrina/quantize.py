@@ -1,10 +1,10 @@
-"""Colour and density quantization (paper eqs. 13-16) and its inverse.
+"""Color and density quantization (paper eqs. 13-16) and its inverse.
 
-Colour: each channel is mapped linearly from its [min, max] over the stored voxels onto
+Color: each channel is mapped linearly from its [min, max] over the stored voxels onto
 ``2^bits - 1`` levels (5-6-5 by default, 4-5-4 for the quest2 preset) and packed into one uint16
 as ``R << (g + b) | G << b | B``. Density: ``q = round((s^g - min^g) / (max^g - min^g) * 255)``
 with gamma ``g = 0.8``, so that low densities (the semi-transparent edges that decide silhouettes)
-get finer steps than the interior of opaque parts. View-dependent colour (optional): nine
+get finer steps than the interior of opaque parts. View-dependent color (optional): nine
 coefficients per voxel, each linear over its own range in 8 bits.
 """
 from __future__ import annotations
@@ -61,7 +61,7 @@ def dequantize_density(q: np.ndarray, gamma: float, lo: float, hi: float) -> np.
     return (np.maximum(g, 0.0) ** (1.0 / gamma)).astype(np.float32)
 
 
-VIEW_COEFFICIENTS = 9  # per voxel: a 3-vector per colour channel (see docs/asset-format.md, "View-dependent colour")
+VIEW_COEFFICIENTS = 9  # per voxel: a 3-vector per color channel (see docs/asset-format.md, "View-dependent color")
 VIEW_CLIP_PERCENT = 0.1  # the range ignores this share of outliers at each end (clipped to it)
 
 

@@ -47,7 +47,7 @@ def _png(path: Path, rgb: np.ndarray) -> None:
 
 def line_plot(series: list[tuple[str, np.ndarray, np.ndarray, tuple]], x_label: str, y_label: str,
               size: tuple[int, int] = (560, 300), log_y: bool = False) -> Image.Image:
-    """A line chart: ``series`` of (name, x (N,), y (N,), RGB colour), axes with 5 ticks each, a legend."""
+    """A line chart: ``series`` of (name, x (N,), y (N,), RGB color), axes with 5 ticks each, a legend."""
     w, h = size
     left, right, top, bottom = 64, 16, 16, 44
     img = Image.new("RGB", size, "white")
@@ -70,11 +70,11 @@ def line_plot(series: list[tuple[str, np.ndarray, np.ndarray, tuple]], x_label: 
         draw.text((4, py(fy) - 6), label, fill=(40, 40, 40))
     draw.text(((w - len(x_label) * 6) // 2, h - 16), x_label, fill=(0, 0, 0))
     draw.text((left + 6, top + 4), y_label, fill=(0, 0, 0))
-    for k, (name, x, y, colour) in enumerate(series):
+    for k, (name, x, y, color) in enumerate(series):
         points = list(zip(px(x).tolist(), py(transform(y)).tolist()))
         if len(points) > 1:
-            draw.line(points, fill=colour, width=2)
-        draw.text((w - right - 150, top + 4 + 14 * k), f"- {name}", fill=colour)
+            draw.line(points, fill=color, width=2)
+        draw.text((w - right - 150, top + 4 + 14 * k), f"- {name}", fill=color)
     return img
 
 
@@ -122,7 +122,7 @@ def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConf
     """The player's render of each held-out frame beside its photo and the error: PSNR / SSIM of the
     asset and the player's frame times at the capture's resolution.
 
-    The asset stores no environment map (the viewer draws a constant colour around it), so with
+    The asset stores no environment map (the viewer draws a constant color around it), so with
     ``background`` (the run's environment map, see :func:`environment`) the asset is rendered on
     black and that map is composited behind it: the photo's surroundings are then not counted as the
     asset's error, and what remains is the reconstruction, bake and quantization inside the box."""
@@ -157,7 +157,7 @@ def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConf
             "ssim": round(float(np.mean([r["ssim"] for r in rows])), 4),
             "ms_mean": round(float(np.mean([r["ms"] for r in rows])), 1),
             "background": "the run's environment map, composited behind the asset" if background is not None
-            else "the asset's own background colour"}
+            else "the asset's own background color"}
 
 
 def turntable(asset: Path, out_dir: Path, config: ReportConfig) -> dict | None:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from vitrina.configs import current_names
 from vitrina.errors import VitrinaError
 
 
@@ -33,7 +34,7 @@ class CheckpointMeta:
         return cls(**known)
 
     def background_model(self):
-        """The run's background: its environment map (a module of ray directions) or its colour ``(3,)``."""
+        """The run's background: its environment map (a module of ray directions) or its color ``(3,)``."""
         from vitrina.fields.background import EnvironmentMap
 
         if self.envmap is None:
@@ -119,7 +120,7 @@ def _read_json(path: Path, what: str) -> dict:
         raise VitrinaError(f"{path} cannot be read ({exc}); {what}") from None
     if not isinstance(value, dict):
         raise VitrinaError(f"{path} is not a JSON object; {what}")
-    return value
+    return current_names(value)
 
 
 def open(path: Path) -> StaticRun | DynamicRun | Composition:  # noqa: A001 (the module's verb: runs.open)

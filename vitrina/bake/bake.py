@@ -39,26 +39,26 @@ def asset_background(meta: CheckpointMeta, log=print) -> tuple[float, float, flo
     seen = meta.background_seen
     if meta.envmap is not None:
         if seen is not None:
-            colour = tuple(round(float(v), 3) for v in np.asarray(seen).reshape(3))
-            log(f"  note: the run's environment map is baked as one colour, its mean over the training views' rays "
-                f"{list(colour)}")
+            color = tuple(round(float(v), 3) for v in np.asarray(seen).reshape(3))
+            log(f"  note: the run's environment map is baked as one color, its mean over the training views' rays "
+                f"{list(color)}")
             return tuple(float(v) for v in np.asarray(seen).reshape(3))
-        log("  note: the run's environment map is not baked; the asset shows its constant background colour")
-    colour = meta.background if meta.background is not None else (1.0, 1.0, 1.0)
-    return tuple(float(v) for v in np.asarray(colour).reshape(3))
+        log("  note: the run's environment map is not baked; the asset shows its constant background color")
+    color = meta.background if meta.background is not None else (1.0, 1.0, 1.0)
+    return tuple(float(v) for v in np.asarray(color).reshape(3))
 
 
 def note_view_dependent(grid, log=print, kept: bool = True) -> None:
-    """Say what happens to the view-dependent colour of ``grid`` (a :class:`GridField`), if it has any:
+    """Say what happens to the view-dependent color of ``grid`` (a :class:`GridField`), if it has any:
     baked (``kept``: 9 more bytes a voxel), or only its diffuse part (an asset with a moving product,
-    whose viewers keep one colour per voxel)."""
+    whose viewers keep one color per voxel)."""
     if grid.config.sh_degree == 0:
         return
     if kept:
-        log("  view-dependent colour (--sh-degree 1): baked, 9 more bytes a voxel")
+        log("  view-dependent color (--sh-degree 1): baked, 9 more bytes a voxel")
     else:
-        log("  note: this field's colour is view-dependent (--sh-degree 1), but an asset with a moving product "
-            "keeps one colour per voxel: only its diffuse part is baked, which can look far worse than the field "
+        log("  note: this field's color is view-dependent (--sh-degree 1), but an asset with a moving product "
+            "keeps one color per voxel: only its diffuse part is baked, which can look far worse than the field "
             "(DTU-20: 13 dB vs 24); train the static scene with --sh-degree 0")
 
 
@@ -242,7 +242,7 @@ def bake(field, config: BakeConfig = BakeConfig(), occupancy: OccupancyGrid | No
     an orbit around the box, where a scene in a large box shows small (DTU-20, pico4: pruning costs
     0.85 dB on the held-out views while the orbit views called it 38 dB from the unpruned level).
     Returns the asset and the intermediate levels (for measuring each step's cost).
-    A grid field with view-dependent colour keeps it (``config.view_dependent``).
+    A grid field with view-dependent color keeps it (``config.view_dependent``).
     """
     rng = np.random.default_rng(config.seed)
     box = np.asarray(field.box.numpy(), np.float64)

@@ -57,8 +57,8 @@ class BakeConfig:
     check_size: int = 160  # their width and height, px
     step_ratio: float = 1.0  # ray-marching step of the check renders, level-0 voxels (as the player)
     lod: LodConfig = field(default_factory=LodConfig)
-    # a field with view-dependent colour (--sh-degree 1) keeps it in the asset: 9 uint8 coefficients a
-    # voxel (the asset's colour 2 bytes, density 1). False: its diffuse part only
+    # a field with view-dependent color (--sh-degree 1) keeps it in the asset: 9 uint8 coefficients a
+    # voxel (the asset's color 2 bytes, density 1). False: its diffuse part only
     view_dependent: bool = True
     seed: int = 0
     chunk_points: int = 1 << 21  # field samples per evaluation batch (memory bound)

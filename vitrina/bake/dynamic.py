@@ -149,7 +149,7 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int =
     for grid in (static.field, dynamic.field.canonical):
         note_view_dependent(grid, log, kept=False)
     log("  static scene")
-    # the viewers draw view-dependent colour in assets without moving objects only
+    # the viewers draw view-dependent color in assets without moving objects only
     result = bake(static.field, replace(config, view_dependent=False), static.occupancy, background=background, log=log)
     transform = np.eye(4)
     transform[:3, :3] = dynamic.scale * dynamic.rotation.numpy().astype(np.float64)

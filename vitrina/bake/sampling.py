@@ -79,7 +79,7 @@ def candidate_bricks(occupancy: OccupancyGrid, origin: np.ndarray, voxel_size: f
 
 
 def has_view_dependence(field) -> bool:
-    """Whether ``field`` is a grid field with view-dependent colour (degree-1 spherical harmonics)."""
+    """Whether ``field`` is a grid field with view-dependent color (degree-1 spherical harmonics)."""
     return isinstance(field, GridField) and field.config.sh_degree == 1
 
 
@@ -87,11 +87,11 @@ def sample_bricks(field, origin: np.ndarray, voxel_size: float, brick_size: int,
                   samples: int, rng: np.random.Generator, chunk_points: int = 1 << 21,
                   view: bool = False) -> np.ndarray:
     """Voxel values of the bricks at integer ``positions: (M, 3)``: ``(M, B^3, 4)`` float32 holding the
-    mean RGB (diffuse colour, in [0, 1]) and mean density (per scene unit) of ``samples`` points per
+    mean RGB (diffuse color, in [0, 1]) and mean density (per scene unit) of ``samples`` points per
     voxel: a Halton set, shifted per voxel by a random offset modulo 1 (stratified and jittered).
     With ``view`` (a field with :func:`has_view_dependence`) ``(M, B^3, 13)``: also the mean of each
-    colour channel's view-dependence vector a_c (world x, y, z; logit units), so that the field's
-    colour along unit direction d is ``sigmoid(logit(diffuse_c) + a_c . d)`` (exact at a point).
+    color channel's view-dependence vector a_c (world x, y, z; logit units), so that the field's
+    color along unit direction d is ``sigmoid(logit(diffuse_c) + a_c . d)`` (exact at a point).
 
     A :class:`~vitrina.fields.grid.GridField` is read by a Numba kernel (same values as its
     ``query_*`` methods, ~20x faster here); any other field through ``query_density``/``query_rgb``.
@@ -133,15 +133,15 @@ def _grid_means(field: GridField, corner: np.ndarray, shift: np.ndarray, base: n
     ncoef = (field.config.sh_degree + 1) ** 2  # the diffuse (DC) coefficient of channel c is column c * ncoef
     out = np.empty((len(corner), 13 if view else 4), np.float32)
     _grid_kernel(corner, shift, base, voxel_size, field.density.detach().numpy().reshape(-1),
-                 field.colour.detach().numpy(), field.resolution, ncoef, box[0], box[1] - box[0],
+                 field.color.detach().numpy(), field.resolution, ncoef, box[0], box[1] - box[0],
                  float(field.config.density_shift), view, out)
     return out
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize, shift_sigma, view, out):
+def _grid_kernel(corner, shift, base, vs, density, color, r, ncoef, bmin, bsize, shift_sigma, view, out):
     """Per voxel: mean over the jittered points of softplus(trilinear density + shift) and of
-    sigmoid(trilinear DC colour), exactly as GridField.query_density / query_rgb(dirs=None) (the
+    sigmoid(trilinear DC color), exactly as GridField.query_density / query_rgb(dirs=None) (the
     training kernel's own trilinear helpers); with ``view``, also the mean view vectors a_c: the field's
     logit is DC + SH_C1 / SH_C0 * (-k1 y + k2 z - k3 x) (fields.grid.sh_to_rgb), so a_c = SH_C1 / SH_C0 *
     (-k3, -k1, k2)."""
@@ -165,14 +165,14 @@ def _grid_kernel(corner, shift, base, vs, density, colour, r, ncoef, bmin, bsize
             for c in range(8):
                 flat = rows[c]
                 sigma += w[c] * density[flat]
-                cr += w[c] * colour[flat, 0]
-                cg += w[c] * colour[flat, ncoef]
-                cb += w[c] * colour[flat, 2 * ncoef]
+                cr += w[c] * color[flat, 0]
+                cg += w[c] * color[flat, ncoef]
+                cb += w[c] * color[flat, 2 * ncoef]
                 if view:
                     for ch in range(3):
-                        acc_v[3 * ch] -= w[c] * SH_RATIO * colour[flat, 4 * ch + 3]
-                        acc_v[3 * ch + 1] -= w[c] * SH_RATIO * colour[flat, 4 * ch + 1]
-                        acc_v[3 * ch + 2] += w[c] * SH_RATIO * colour[flat, 4 * ch + 2]
+                        acc_v[3 * ch] -= w[c] * SH_RATIO * color[flat, 4 * ch + 3]
+                        acc_v[3 * ch + 1] -= w[c] * SH_RATIO * color[flat, 4 * ch + 1]
+                        acc_v[3 * ch + 2] += w[c] * SH_RATIO * color[flat, 4 * ch + 2]
             acc_s += softplus(sigma + shift_sigma)
             acc_r += 1.0 / (1.0 + math.exp(-cr))
             acc_g += 1.0 / (1.0 + math.exp(-cg))

@@ -39,7 +39,7 @@ def intrinsics_from_colmap(camera) -> tuple[float, float, float, float, list[flo
 
 
 def read_colmap(path: Path, image_dir: Path | None = None) -> Scene:
-    """Registered images of a COLMAP model, sorted by name; points with colours from ``points3D``.
+    """Registered images of a COLMAP model, sorted by name; points with colors from ``points3D``.
 
     Images are looked up in ``image_dir`` or, by default, ``images/`` beside ``sparse/``.
     """

@@ -76,7 +76,7 @@ class Scene:
         if not self.splits:
             self.splits = {"train": np.arange(n)}
         self.splits = {k: np.asarray(v, dtype=np.int64) for k, v in self.splits.items()}
-        self.background = _numbers(self.background, (3,), "the background colour", np.float32)
+        self.background = _numbers(self.background, (3,), "the background color", np.float32)
         if self.mask_classes is None:
             self.mask_classes = dict(SEMANTIC_CLASSES)
         check_cameras(self.cameras, self.frame_names())

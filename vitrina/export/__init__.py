@@ -1,5 +1,5 @@
 """Export an asset or a trained run to files other tools open: a GLB mesh (marching cubes, vertex
-colours, simplified) or a PLY point cloud.
+colors, simplified) or a PLY point cloud.
 
     from vitrina.export import ExportConfig, export
     export("scene.vitrina", "scene.glb", ExportConfig(format="glb", faces=100_000))

@@ -3,12 +3,12 @@
 GLB: marching cubes (scikit-image) on density at ``surface`` times the density of solid matter (the
 99.9th percentile of the samples): a trained grid's density is a blurred step, and its half-maximum
 is where the surface is however far training went (a fixed absolute level either misses a softly
-trained field or bloats a crisp one). Vertex colours from the volume (density-weighted), floaters below
+trained field or bloats a crisp one). Vertex colors from the volume (density-weighted), floaters below
 ``min_component`` of the triangles dropped and the rest simplified to ``faces`` triangles (open3d
 quadric decimation), written by trimesh. glTF is +Y up and metres; vitrina's scenes are +Z up, so
 the mesh is turned (x, y, z) -> (x, z, -y) and scaled by nothing (one scene unit = one metre).
 
-PLY: the samples denser than the same iso-level, as points with their colour and density, in
+PLY: the samples denser than the same iso-level, as points with their color and density, in
 vitrina's own frame (+Z up; PLY has no convention).
 """
 from __future__ import annotations
@@ -60,7 +60,7 @@ def iso_density(volume: DensityVolume, config: ExportConfig) -> float:
 
 
 def mesh_from_volume(volume: DensityVolume, config: ExportConfig, log=print):
-    """(vertices (V, 3) world, faces (F, 3) int, colours (V, 3) in [0, 1], iso density)."""
+    """(vertices (V, 3) world, faces (F, 3) int, colors (V, 3) in [0, 1], iso density)."""
     import open3d as o3d
     from skimage.measure import marching_cubes
 
@@ -72,7 +72,7 @@ def mesh_from_volume(volume: DensityVolume, config: ExportConfig, log=print):
     verts = verts + volume.origin
     log(f"  marching cubes at density {iso:.3g}: {len(verts)} vertices, {len(faces)} triangles")
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(faces))
-    mesh.vertex_colors = o3d.utility.Vector3dVector(volume.colour_at(verts))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(volume.color_at(verts))
     clusters, sizes, _ = (np.asarray(x) for x in mesh.cluster_connected_triangles())
     small = sizes[clusters] < config.min_component * len(faces)
     if small.any():
@@ -89,11 +89,11 @@ def mesh_from_volume(volume: DensityVolume, config: ExportConfig, log=print):
             iso)
 
 
-def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> None:
-    """A binary glTF of one mesh with per-vertex RGBA colours, turned +Y up."""
+def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> None:
+    """A binary glTF of one mesh with per-vertex RGBA colors, turned +Y up."""
     import trimesh
 
-    rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], 1).astype(np.uint8)
+    rgba = np.concatenate([np.round(colors * 255), np.full((len(colors), 1), 255)], 1).astype(np.uint8)
     mesh = trimesh.Trimesh(vertices @ Z_UP_TO_Y_UP.T, faces, vertex_colors=rgba, process=False)
     from trimesh.exchange.gltf import export_glb
 
@@ -104,7 +104,7 @@ def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colours: np.nd
         tmp.write_bytes(export_glb(trimesh.Scene(mesh), tree_postprocessor=sign))
 
 
-def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.ndarray) -> None:
+def write_ply(out: Path, points: np.ndarray, colors: np.ndarray, density: np.ndarray) -> None:
     """A binary PLY point cloud: x, y, z (float32), red, green, blue (uint8), density (float32)."""
     from plyfile import PlyData, PlyElement
 
@@ -113,7 +113,7 @@ def write_ply(out: Path, points: np.ndarray, colours: np.ndarray, density: np.nd
     for k, name in enumerate("xyz"):
         rows[name] = points[:, k]
     for k, name in enumerate(("red", "green", "blue")):
-        rows[name] = np.round(colours[:, k] * 255)
+        rows[name] = np.round(colors[:, k] * 255)
     rows["density"] = density
     with atomic_file(out) as tmp:  # the comment is what lets --overwrite replace this file
         PlyData([PlyElement.describe(rows, "vertex")], comments=["vitrina point cloud"]).write(str(tmp))
@@ -136,8 +136,8 @@ def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overw
     log(f"  {source}: {'x'.join(map(str, volume.sigma.shape))} samples, spacing {volume.spacing.min():.4g}")
     report = {"source": str(source), "out": str(out), "format": config.format}
     if config.format == "glb":
-        vertices, faces, colours, iso = mesh_from_volume(volume, config, log)
-        write_glb(out, vertices, faces, colours)
+        vertices, faces, colors, iso = mesh_from_volume(volume, config, log)
+        write_glb(out, vertices, faces, colors)
         report.update(vertices=int(len(vertices)), faces=int(len(faces)), up="+y (glTF); vitrina +z -> glTF +y")
         world = vertices
     else:

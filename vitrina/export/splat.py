@@ -3,10 +3,10 @@ SuperSplat / PlayCanvas, Spark (three.js), Babylon.js and the Unity and Unreal s
 
 One isotropic Gaussian per occupied voxel (density above the level for ``min_opacity``), at the voxel's
 centre, standard deviation ``SCALE_PER_VOXEL`` voxel sizes,
-opacity ``1 - exp(-sigma * voxel size)`` (the voxel's own alpha along a ray through it), colour the
-baked RGB (``f_dc = (rgb - 0.5) / C0``). An asset's view-dependent colour (docs/asset-format.md:
+opacity ``1 - exp(-sigma * voxel size)`` (the voxel's own alpha along a ray through it), color the
+baked RGB (``f_dc = (rgb - 0.5) / C0``). An asset's view-dependent color (docs/asset-format.md:
 ``sigmoid(logit(c) + a . d)``, d the unit ray direction) becomes degree-1 spherical harmonics by its
-first-order expansion at the diffuse colour, ``c + c (1 - c) a . d`` (:func:`sh_rest`). Splat viewers expect +Y
+first-order expansion at the diffuse color, ``c + c (1 - c) a . d`` (:func:`sh_rest`). Splat viewers expect +Y
 up, vitrina is +Z up: positions and the SH directions are turned as the GLB export turns its mesh,
 ``(x, y, z) -> (x, z, -y)``; one scene unit = one metre.
 
@@ -36,7 +36,7 @@ SPLAT_BYTES = 4 * 26 + 96  # a file row (17 or 26 float32) and the arrays that b
 
 class Splats:
     """Gaussians in vitrina's frame (+Z up): ``positions (N, 3)``, ``sigma (N,)`` std dev, ``opacity (N,)``
-    in (0, 1), ``rgb (N, 3)`` diffuse colour, ``view (N, 9) | None`` the asset's view coefficients."""
+    in (0, 1), ``rgb (N, 3)`` diffuse color, ``view (N, 9) | None`` the asset's view coefficients."""
 
     def __init__(self, positions, sigma, opacity, rgb, view=None, voxel_size=0.0, level=0, note=""):
         self.positions, self.sigma, self.opacity, self.rgb, self.view = positions, sigma, opacity, rgb, view
@@ -125,11 +125,11 @@ def fit(splats: Splats, max_splats: int | None) -> Splats:
 
 def sh_rest(rgb: np.ndarray, view: np.ndarray) -> np.ndarray:
     """Degree-1 SH coefficients (N, 3 channels, 3) in the file's +Y-up frame from vitrina's view vectors,
-    by the first-order expansion of ``sigmoid(logit(c) + a . d)`` at the diffuse colour: ``c + k a . d``,
+    by the first-order expansion of ``sigmoid(logit(c) + a . d)`` at the diffuse color: ``c + k a . d``,
     ``k = c (1 - c)`` (a least-squares fit over all directions measured worse against the player: it moves
-    the colour seen head-on to fit directions no camera sees).
+    the color seen head-on to fit directions no camera sees).
 
-    3DGS: colour = 0.5 + C0 f_dc + C1 (-y f_1 + z f_2 - x f_3), (x, y, z) the unit direction from the
+    3DGS: color = 0.5 + C0 f_dc + C1 (-y f_1 + z f_2 - x f_3), (x, y, z) the unit direction from the
     camera in the file's frame, vitrina's (x, y, z) -> (x, z, -y): vitrina's d = (x, -z, y), so
     k a . d = k (a_x x - a_y z + a_z y), and f_1 = -k a_z / C1, f_2 = -k a_y / C1, f_3 = -k a_x / C1."""
     c = np.clip(rgb, 0.001, 0.999)

@@ -1,4 +1,4 @@
-"""A dense density + colour volume read from an asset or a trained run: what the exporters mesh."""
+"""A dense density + color volume read from an asset or a trained run: what the exporters mesh."""
 from __future__ import annotations
 
 import math
@@ -16,7 +16,7 @@ from vitrina.memory import check_memory, default_limit
 class DensityVolume:
     """Samples on a regular grid: sample ``(i, j, k)`` sits at world ``origin + (i, j, k) * spacing``.
 
-    ``sigma: (X, Y, Z)`` density per scene unit; ``rgb: (X, Y, Z, 3)`` colour in [0, 1];
+    ``sigma: (X, Y, Z)`` density per scene unit; ``rgb: (X, Y, Z, 3)`` color in [0, 1];
     ``spacing: (3,)`` scene units between samples; ``box: (2, 3)`` the scene box (world).
     """
 
@@ -30,9 +30,9 @@ class DensityVolume:
         """Grid coordinates ``(P, 3)`` (fractional allowed) -> world points ``(P, 3)``."""
         return self.origin + np.asarray(index, np.float64) * self.spacing
 
-    def colour_at(self, points: np.ndarray) -> np.ndarray:
-        """Colour ``(P, 3)`` at world ``points (P, 3)``, trilinear and density-weighted: the colour a ray
-        crossing there sees. Plain trilinear colour would mix in the arbitrary colour of empty
+    def color_at(self, points: np.ndarray) -> np.ndarray:
+        """Color ``(P, 3)`` at world ``points (P, 3)``, trilinear and density-weighted: the color a ray
+        crossing there sees. Plain trilinear color would mix in the arbitrary color of empty
         voxels next to a surface, and surfaces are exactly where exports put their vertices."""
         from scipy.ndimage import map_coordinates
 
@@ -43,7 +43,7 @@ class DensityVolume:
         return np.clip(rgb / np.maximum(weight, 1e-12)[:, None], 0.0, 1.0)
 
 
-# peak bytes a sample of the dense volume costs: sigma and rgb (float32), the colour lookup's weighted
+# peak bytes a sample of the dense volume costs: sigma and rgb (float32), the color lookup's weighted
 # copies, the iso percentile's copy and marching cubes' work arrays; a run's grid adds the query points
 ASSET_SAMPLE_BYTES = 48
 RUN_SAMPLE_BYTES = 96
@@ -98,7 +98,7 @@ def volume_from_run(run: Path, chunk: int = 1 << 20, max_memory: int | None = No
     sigma = np.empty(len(points), np.float32)
     rgb = np.empty((len(points), 3), np.float32)
     for a in range(0, len(points), chunk):
-        d, c = field.query(points[a:a + chunk])  # diffuse colour: exports have no view direction
+        d, c = field.query(points[a:a + chunk])  # diffuse color: exports have no view direction
         sigma[a:a + chunk], rgb[a:a + chunk] = d.numpy(), c.numpy()
     return DensityVolume(sigma.reshape(r, r, r), rgb.reshape(r, r, r, 3), box[0], spacing, box)
 

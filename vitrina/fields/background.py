@@ -1,4 +1,4 @@
-"""What a ray sees after it leaves the scene box: a constant colour, or a learned environment map."""
+"""What a ray sees after it leaves the scene box: a constant color, or a learned environment map."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 
 class EnvironmentMap(torch.nn.Module):
-    """An equirectangular ``(3, H, 2H)`` texture of colour logits, looked up by unit ray direction.
+    """An equirectangular ``(3, H, 2H)`` texture of color logits, looked up by unit ray direction.
 
     Real captures (a product on a stand in a room) have no constant background: whatever lies
     beyond the scene box is modelled as infinitely far away, which is exact for distant walls and a
@@ -29,8 +29,8 @@ class EnvironmentMap(torch.nn.Module):
 
     @torch.no_grad()
     def mean_seen(self, dirs: torch.Tensor, rays: int = 1 << 16) -> torch.Tensor:
-        """The map's mean colour ``(3,)`` over (up to ``rays``, evenly spaced) ray directions ``dirs: (N, 3)``:
-        one colour for an asset that cannot carry the map. Over the training rays it is the map as the
+        """The map's mean color ``(3,)`` over (up to ``rays``, evenly spaced) ray directions ``dirs: (N, 3)``:
+        one color for an asset that cannot carry the map. Over the training rays it is the map as the
         cameras saw it (directions they never saw would pull a sphere average towards the untrained 0.5)."""
         step = max(1, len(dirs) // rays)
         return self(dirs[::step]).mean(0)

@@ -5,7 +5,7 @@ positional encodings of x (normalised to the region's box) and t, about 25 k par
 evaluated only on samples inside the dynamic region — a coarse boolean grid over the region's box —
 and is zero elsewhere, so static parts of the scene cost nothing (docs/benchmarks.md, "Platform": an MLP on
 every sample dominates a CPU step). A deformation cannot make a light flash, so an optional
-time-dependent gain (per-keyframe RGB, linear in time) scales the colour inside the region.
+time-dependent gain (per-keyframe RGB, linear in time) scales the color inside the region.
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ class DeformationFieldConfig:
     position_frequencies: int = 8  # sin/cos octaves of x (normalised to [-1, 1] over the region box)
     time_frequencies: int = 6  # sin/cos octaves of t in [0, 1]
     max_displacement: float = 1.0  # |Δ| per axis at most, in units of the region box's half size
-    appearance_keyframes: int = 16  # keyframes of the time-dependent colour gain; 0: no appearance term
+    appearance_keyframes: int = 16  # keyframes of the time-dependent color gain; 0: no appearance term
 
     def input_dim(self) -> int:
         return 3 * (1 + 2 * self.position_frequencies) + 1 + 2 * self.time_frequencies
@@ -113,7 +113,7 @@ class DeformationField(torch.nn.Module):
 
 
 class TimeAppearance(torch.nn.Module):
-    """A colour gain ``(P, 3)`` in (0, 2) per time: ``keyframes`` learned RGB logits, linear in time."""
+    """A color gain ``(P, 3)`` in (0, 2) per time: ``keyframes`` learned RGB logits, linear in time."""
 
     def __init__(self, keyframes: int):
         super().__init__()

@@ -1,12 +1,12 @@
-"""The static radiance field: an explicit voxel grid of density and colour, trilinearly interpolated.
+"""The static radiance field: an explicit voxel grid of density and color, trilinearly interpolated.
 
 Chosen by measurement (docs/benchmarks.md, "Platform"): on CPU, a channels-last ``(R^3, C)`` grid read with
 one concatenated 8-corner ``index_select`` is 1.4x faster than ``grid_sample`` and its backward is a
-single ``index_add``. Colour is RGB (``sh_degree=0``) or degree-1 spherical harmonics (``sh_degree=1``,
-view-dependent, 4x the colour channels). The grid grows coarse-to-fine with :meth:`GridField.upsample`.
+single ``index_add``. Color is RGB (``sh_degree=0``) or degree-1 spherical harmonics (``sh_degree=1``,
+view-dependent, 4x the color channels). The grid grows coarse-to-fine with :meth:`GridField.upsample`.
 
 A grid can be *sparse*: an ``index (R^3,)`` int32 maps each vertex to a row of compact ``(M + 1, C)``
-tensors, row 0 being the empty vertex (density ``EMPTY_RAW``, colour 0) that every vertex far from the
+tensors, row 0 being the empty vertex (density ``EMPTY_RAW``, color 0) that every vertex far from the
 surface shares. Training allocates only the vertices near occupied space (lego-20: 40 % of the
 shrunk box's), and Adam, the gradient buffers and TV cost what those cost (:meth:`GridField.resample`).
 """
@@ -26,7 +26,7 @@ EMPTY_RAW = -30.0  # raw density of a sparse grid's unallocated vertices: softpl
 @dataclass
 class GridFieldConfig:
     resolution: int = 128  # voxels per axis at the end of coarse-to-fine growth
-    sh_degree: int = 0  # 0: RGB, 1: view-dependent colour (4 coefficients per channel)
+    sh_degree: int = 0  # 0: RGB, 1: view-dependent color (4 coefficients per channel)
     density_shift: float = -4.0  # softplus(x + shift): a fresh grid is nearly empty, smooth gradient
 
     @property
@@ -73,7 +73,7 @@ def trilinear_reference(grid: torch.Tensor, resolution: int, points01: torch.Ten
 def sh_to_rgb(coeffs: torch.Tensor, dirs: torch.Tensor | None, degree: int) -> torch.Tensor:
     """``coeffs: (P, 3 * (degree+1)^2)`` channel-major, unit ``dirs: (P, 3)`` -> RGB ``(P, 3)`` in (0, 1).
 
-    Scaled so that the DC coefficient alone is the logit of the diffuse colour.
+    Scaled so that the DC coefficient alone is the logit of the diffuse color.
     """
     if degree == 0:
         return torch.sigmoid(coeffs)
@@ -84,10 +84,10 @@ def sh_to_rgb(coeffs: torch.Tensor, dirs: torch.Tensor | None, degree: int) -> t
 
 
 class GridField(torch.nn.Module):
-    """Density and colour on a dense grid over ``box: (2, 3)`` (scene units).
+    """Density and color on a dense grid over ``box: (2, 3)`` (scene units).
 
-    Density and colour are separate ``(R^3, C)`` tensors: sampling first reads density alone (no
-    gradient) to find where rays terminate, then colour only where it matters. A sparse grid's are
+    Density and color are separate ``(R^3, C)`` tensors: sampling first reads density alone (no
+    gradient) to find where rays terminate, then color only where it matters. A sparse grid's are
     ``(M + 1, C)`` rows behind ``index`` (see the module's docstring).
     """
 
@@ -97,8 +97,8 @@ class GridField(torch.nn.Module):
         self.register_buffer("box", torch.as_tensor(box, dtype=torch.float32).reshape(2, 3))
         self.resolution = resolution or config.resolution
         self.density = torch.nn.Parameter(torch.zeros(self.resolution ** 3, 1))
-        self.colour = torch.nn.Parameter(torch.zeros(self.resolution ** 3, config.channels - 1))
-        self.index: torch.Tensor | None = None  # sparse: (R^3,) int32 rows of density and colour
+        self.color = torch.nn.Parameter(torch.zeros(self.resolution ** 3, config.channels - 1))
+        self.index: torch.Tensor | None = None  # sparse: (R^3,) int32 rows of density and color
         self._vertices: torch.Tensor | None = None
         # vitrina.render.ndc.NDC, or None: the box, the grid and its densities are in NDC and every ray is
         # mapped there before it is marched (a forward-facing capture); None: world space
@@ -106,11 +106,11 @@ class GridField(torch.nn.Module):
 
     @classmethod
     def from_tensors(cls, config: GridFieldConfig, box, resolution: int, density: torch.Tensor,
-                     colour: torch.Tensor, index: torch.Tensor | None = None, ndc=None) -> "GridField":
+                     color: torch.Tensor, index: torch.Tensor | None = None, ndc=None) -> "GridField":
         """A field holding these tensors (dense ``(R^3, C)``, or sparse rows with their ``index``)."""
         field = cls(config, box, resolution=1)  # resolution 1: no R^3 zeros made only to be replaced
         field.resolution = resolution
-        field.density, field.colour = torch.nn.Parameter(density), torch.nn.Parameter(colour)
+        field.density, field.color = torch.nn.Parameter(density), torch.nn.Parameter(color)
         field.index, field.ndc = index, ndc
         return field
 
@@ -140,12 +140,12 @@ class GridField(torch.nn.Module):
         return self.density_from_raw(trilinear(self.density, self.resolution, self.normalize(points), self.index)[:, 0])
 
     def query_rgb(self, points: torch.Tensor, dirs: torch.Tensor | None = None) -> torch.Tensor:
-        """``points: (P, 3)`` world, unit ``dirs: (P, 3)`` (None: diffuse colour) -> rgb ``(P, 3)`` in (0, 1)."""
+        """``points: (P, 3)`` world, unit ``dirs: (P, 3)`` (None: diffuse color) -> rgb ``(P, 3)`` in (0, 1)."""
         degree = self.config.sh_degree
         if dirs is None and degree > 0:  # only the DC coefficients
-            return sh_to_rgb(trilinear(self.colour[:, ::4].contiguous(), self.resolution, self.normalize(points),
+            return sh_to_rgb(trilinear(self.color[:, ::4].contiguous(), self.resolution, self.normalize(points),
                                        self.index), None, 0)
-        return sh_to_rgb(trilinear(self.colour, self.resolution, self.normalize(points), self.index), dirs, degree)
+        return sh_to_rgb(trilinear(self.color, self.resolution, self.normalize(points), self.index), dirs, degree)
 
     def query(self, points: torch.Tensor, dirs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``points: (P, 3)`` world -> density ``(P,)`` per scene unit, rgb ``(P, 3)`` in (0, 1)."""
@@ -157,7 +157,7 @@ class GridField(torch.nn.Module):
         if self.sparse:
             raise ValueError("upsample is for dense grids; a sparse one grows with resample")
         r = self.resolution
-        for name in ("density", "colour"):
+        for name in ("density", "color"):
             vol = getattr(self, name).view(r, r, r, -1).permute(3, 0, 1, 2)[None]
             vol = F.interpolate(vol, size=(resolution,) * 3, mode="trilinear", align_corners=True)
             setattr(self, name, torch.nn.Parameter(vol[0].permute(1, 2, 3, 0).reshape(-1, vol.shape[1]).contiguous()))
@@ -187,7 +187,7 @@ class GridField(torch.nn.Module):
             return new.contiguous()
 
         self.density = torch.nn.Parameter(carry(self.density, EMPTY_RAW))
-        self.colour = torch.nn.Parameter(carry(self.colour))
+        self.color = torch.nn.Parameter(carry(self.color))
         if vertices is None:
             self.index = None
         else:
@@ -204,7 +204,7 @@ class GridField(torch.nn.Module):
             return self
         return GridField.from_tensors(self.config, self.box, self.resolution,
                                       self.density.detach().index_select(0, self.index),
-                                      self.colour.detach().index_select(0, self.index), ndc=self.ndc)
+                                      self.color.detach().index_select(0, self.index), ndc=self.ndc)
 
     def dense_density(self) -> torch.Tensor:
         """Density at every grid vertex, ``(R, R, R)``."""

@@ -3,7 +3,7 @@
 For a time in seconds each dynamic object is resampled into the static object's levels: at every
 static voxel centre inside the object's region (mapped into object space by the inverse of its
 transform), the displacement grids give Δ for the clip time, the canonical levels are read at
-``x + Δ`` and the result joins the static voxel as one medium (densities add, colours density-weighted,
+``x + Δ`` and the result joins the static voxel as one medium (densities add, colors density-weighted,
 as :mod:`vitrina.render.joint` renders fields). The merged levels then render with the static
 kernel, skipping and LOD included. The web viewer does the same per sample in its shader
 (docs/asset-format.md, "Dynamic objects").
@@ -73,7 +73,7 @@ def in_region(deformation: Deformation, points: np.ndarray) -> np.ndarray:
 
 def sample_level(level: SparseLevel, points: np.ndarray) -> np.ndarray:
     """``(P, 4)`` rgb + density of a level at world ``points`` (the player's trilinear rule: density 0
-    outside and in empty bricks, colour renormalised over the voxels that exist)."""
+    outside and in empty bricks, color renormalised over the voxels that exist)."""
     b = level.brick_size
     g = (points - level.origin) / level.voxel_size - 0.5
     base = np.floor(g).astype(np.int64)
@@ -140,9 +140,9 @@ def merge_dynamic(level: SparseLevel, k: int, obj: DynamicObject, canonical: lis
     voxel = ((ijk[:, 0] % b) * b + ijk[:, 1] % b) * b + ijk[:, 2] % b
     static = rgba[brick[ok], voxel[ok]]
     sigma = static[:, 3] + sigma_d[ok]
-    colour = (static[:, 3:4] * static[:, :3] + sigma_d[ok, None] * rgb_d[ok]) / np.maximum(sigma, 1e-12)[:, None]
-    colour = np.where((sigma > 0)[:, None], colour, static[:, :3])
-    rgba[brick[ok], voxel[ok]] = np.concatenate([colour, sigma[:, None]], 1).astype(np.float32)
+    color = (static[:, 3:4] * static[:, :3] + sigma_d[ok, None] * rgb_d[ok]) / np.maximum(sigma, 1e-12)[:, None]
+    color = np.where((sigma > 0)[:, None], color, static[:, :3])
+    rgba[brick[ok], voxel[ok]] = np.concatenate([color, sigma[:, None]], 1).astype(np.float32)
     return SparseLevel(level.voxel_size, level.origin, level.dims, level.brick_size, ind, rgba)
 
 

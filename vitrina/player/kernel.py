@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 MACRO = 4  # bricks per macro cell and axis
-VIEW_EPS = 1e-3  # view-dependent colour: the diffuse colour is clamped to [eps, 1 - eps] before its logit
+VIEW_EPS = 1e-3  # view-dependent color: the diffuse color is clamped to [eps, 1 - eps] before its logit
 
 
 @njit(inline="always", fastmath=True, cache=True)
@@ -103,7 +103,7 @@ def _axis(g, n, shift):
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _view_colour(c, offset):
+def _view_color(c, offset):
     """Diffuse ``c`` in [0, 1] seen with logit ``offset`` (a_c . d): sigmoid(logit(c) + offset), as
     c / (c + (1 - c) e^-offset), one exp and no log (c clamped to [eps, 1 - eps] first)."""
     c = min(max(c, VIEW_EPS), 1.0 - VIEW_EPS)
@@ -113,10 +113,10 @@ def _view_colour(c, offset):
 @njit(inline="always", fastmath=True, cache=True)
 def _sample(k, px, py, pz, org, vs, bdims, bshift, ind_off, ind, pool, has_view, dx, dy, dz):
     """Trilinear (density, r, g, b, the logit offsets a . d of r, g, b, any corner exists) of level k at a
-    world point seen along the unit direction d. Missing bricks read density 0; colour weights are
+    world point seen along the unit direction d. Missing bricks read density 0; color weights are
     renormalised over the corners that exist, so a stored brick next to an empty one shows no dark
-    fringe. With ``has_view`` the offsets interpolate the view vectors a with the colour's weights (the
-    caller sees the colour as ``sigmoid(logit(rgb) + a . d)``, :func:`_view_colour`); else they are 0."""
+    fringe. With ``has_view`` the offsets interpolate the view vectors a with the color's weights (the
+    caller sees the color as ``sigmoid(logit(rgb) + a . d)``, :func:`_view_color`); else they are 0."""
     sh = bshift[k]
     b = 1 << sh
     nby, nbz = bdims[k, 1], bdims[k, 2]
@@ -239,15 +239,15 @@ def march(c2w, fx, fy, cx, cy, width, height, box, org, vs, bdims, bshift, ind_o
                 sigma2, cr2, cg2, cb2, vr2, vg2, vb2, valid2 = _sample(k + 1, px, py, pz, org, vs, bdims, bshift,
                                                                        ind_off, ind, pool, has_view, dx, dy, dz)
                 sigma = w * sigma + (1.0 - w) * sigma2
-                if has_view and sigma > 0.0:  # each level's colour seen along the ray, then blended
-                    cr, cg, cb = _view_colour(cr, vr), _view_colour(cg, vg), _view_colour(cb, vb)
-                    cr2, cg2, cb2 = _view_colour(cr2, vr2), _view_colour(cg2, vg2), _view_colour(cb2, vb2)
+                if has_view and sigma > 0.0:  # each level's color seen along the ray, then blended
+                    cr, cg, cb = _view_color(cr, vr), _view_color(cg, vg), _view_color(cb, vb)
+                    cr2, cg2, cb2 = _view_color(cr2, vr2), _view_color(cg2, vg2), _view_color(cb2, vb2)
                 if valid and valid2:
                     cr, cg, cb = w * cr + (1.0 - w) * cr2, w * cg + (1.0 - w) * cg2, w * cb + (1.0 - w) * cb2
                 elif valid2:
                     cr, cg, cb = cr2, cg2, cb2
-            elif has_view and sigma > 0.0:  # (colour is not used where the sample is empty)
-                cr, cg, cb = _view_colour(cr, vr), _view_colour(cg, vg), _view_colour(cb, vb)
+            elif has_view and sigma > 0.0:  # (color is not used where the sample is empty)
+                cr, cg, cb = _view_color(cr, vr), _view_color(cg, vg), _view_color(cb, vb)
             if sigma > 0.0:
                 alpha = 1.0 - math.exp(-sigma * step * stride)
                 weight = trans * alpha

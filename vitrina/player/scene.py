@@ -17,9 +17,9 @@ from vitrina.quantize import VIEW_COEFFICIENTS, dequantize_density, dequantize_r
 class SparseLevel:
     """One LOD level in float form. Voxel (i, j, k) covers ``origin + [i, i+1) * voxel_size``.
 
-    ``indirection: (BX, BY, BZ)`` int32 brick id or -1; ``rgba: (N, B^3, 4)`` float32, colour in [0, 1]
+    ``indirection: (BX, BY, BZ)`` int32 brick id or -1; ``rgba: (N, B^3, 4)`` float32, color in [0, 1]
     and density per scene unit, brick voxels x-major; ``view: (N, B^3, 9)`` float32 or None: per channel
-    c the 3-vector a_c of view-dependent colour ``sigmoid(logit(rgb_c) + a_c . d)`` (d: unit ray direction).
+    c the 3-vector a_c of view-dependent color ``sigmoid(logit(rgb_c) + a_c . d)`` (d: unit ray direction).
     """
 
     voxel_size: float
@@ -108,7 +108,7 @@ class PlayerScene:
         cells = [skip_cell(lv, k) for k, lv in enumerate(levels)]
         skips = [skip_grid(lv, c) for lv, c in zip(levels, cells)]
         macros = [macro_grid(s) for s in skips]
-        # per pool voxel: r, g, b, density, then with view-dependent colour its 9 coefficients (zeros for
+        # per pool voxel: r, g, b, density, then with view-dependent color its 9 coefficients (zeros for
         # a level without); one row per voxel, so a sample's reads stay on one or two cache lines
         self.has_view = any(lv.view is not None for lv in levels)
         rows = [lv.rgba.reshape(-1, 4) if not self.has_view else np.concatenate(

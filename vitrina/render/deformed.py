@@ -10,9 +10,9 @@ in three:
 2. PyTorch: Δ only for the samples inside the region, canonical points ``x' = x + Δ(x, t)``
    (with gradients through :meth:`~vitrina.fields.deformation.DeformationField.displace`, the MLP
    with a backward over the rows that get a gradient);
-3. :class:`_PointsRender` (Numba, a ``torch.autograd.Function``): trilinear density and colour of the
+3. :class:`_PointsRender` (Numba, a ``torch.autograd.Function``): trilinear density and color of the
    canonical grid at the given points, compositing, early termination; its backward gives the grid's
-   density and colour gradients (as :mod:`~vitrina.render.fused` does) and each point's gradient (the
+   density and color gradients (as :mod:`~vitrina.render.fused` does) and each point's gradient (the
    spatial derivative of the trilinear interpolation), which autograd carries into Δ's parameters,
    and the gradients of the per-ray appearance gain and background.
 
@@ -132,8 +132,8 @@ def march(origins: torch.Tensor, dirs: torch.Tensor, box: torch.Tensor, step: fl
 
 
 @njit(fastmath=True, cache=True)
-def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree, bmin, bsize, step, shift, thr,
-         bg, out, used, grad_out, grad_density, grad_colour, grad_points, grad_gain, backward):
+def _ray(ray, starts, points, ts, inside, dirs, gain, density, color, r, degree, bmin, bsize, step, shift, thr,
+         bg, out, used, grad_out, grad_density, grad_color, grad_points, grad_gain, backward):
     """Forward (``backward=False``: writes ``out[ray]`` and ``used[ray]``, the samples composited
     before the transmittance fell below ``thr``) or backward (the first ``used[ray]`` samples'
     gradients) of one ray."""
@@ -143,8 +143,8 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
     w = np.empty(8, np.float32)
     basis = np.empty(4, np.float32)
     ncoef = (degree + 1) * (degree + 1)
-    rgb = np.empty(3, np.float32)  # the grid's colour (sigmoid)
-    col = np.empty(3, np.float32)  # the sample's colour: rgb times the gain inside the region
+    rgb = np.empty(3, np.float32)  # the grid's color (sigmoid)
+    col = np.empty(3, np.float32)  # the sample's color: rgb times the gain inside the region
     coef = np.empty(12, np.float32)
     d_coef = np.empty(12, np.float32)
     g_corner = np.empty(8, np.float32)
@@ -161,7 +161,7 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
         base, fx, fy, fz = _corners(px, py, pz, bmin, bsize, r)
         _weights(fx, fy, fz, w)
         _rows(base, corner_off, no_index, rows)
-        x = _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb)
+        x = _lookup(density, color, rows, w, basis, ncoef, shift, coef, rgb)
         for ch in range(3):
             col[ch] = rgb[ch] * gain[ray, ch] if inside[j] else rgb[ch]
         sigma = softplus(x)
@@ -193,8 +193,8 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
             grad_density[idx] += w[c] * d_raw
             v = d_raw * density[idx]
             for k in range(3 * ncoef):
-                grad_colour[idx, k] += w[c] * d_coef[k]
-                v += d_coef[k] * colour[idx, k]
+                grad_color[idx, k] += w[c] * d_coef[k]
+                v += d_coef[k] * color[idx, k]
             g_corner[c] = v
         # d / d(fx, fy, fz) of the trilinear weights (corners dz fastest: c = 4a + 2b + c')
         gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
@@ -218,67 +218,67 @@ def _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree
 
 
 @njit(parallel=True, cache=True)
-def _forward(starts, points, ts, inside, dirs, gain, density, colour, r, degree, bmin, bsize, step, shift, thr,
+def _forward(starts, points, ts, inside, dirs, gain, density, color, r, degree, bmin, bsize, step, shift, thr,
              bg, out, used):
     dummy_g = np.zeros((1, N_LINEAR), np.float32)
     dummy_d = np.zeros(1, np.float32)
     dummy_c = np.zeros((1, 1), np.float32)
     dummy_p = np.zeros((1, 3), np.float32)
     for ray in prange(len(starts) - 1):
-        _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree, bmin, bsize, step, shift, thr,
+        _ray(ray, starts, points, ts, inside, dirs, gain, density, color, r, degree, bmin, bsize, step, shift, thr,
              bg, out, used, dummy_g, dummy_d, dummy_c, dummy_p, dummy_p, False)
 
 
 @njit(parallel=True, cache=True)
-def _backward(starts, points, ts, inside, dirs, gain, density, colour, r, degree, bmin, bsize, step, shift, thr,
-              bg, out, used, grad_out, grad_density, grad_colour, grad_points, grad_gain):
+def _backward(starts, points, ts, inside, dirs, gain, density, color, r, degree, bmin, bsize, step, shift, thr,
+              bg, out, used, grad_out, grad_density, grad_color, grad_points, grad_gain):
     """Rays split into one contiguous chunk per grid-gradient buffer (points and rays are each one
     ray's own: no conflicts)."""
     n_chunks = grad_density.shape[0]
     n = len(starts) - 1
     for chunk in prange(n_chunks):
         for ray in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
-            _ray(ray, starts, points, ts, inside, dirs, gain, density, colour, r, degree, bmin, bsize, step, shift,
-                 thr, bg, out, used, grad_out, grad_density[chunk], grad_colour[chunk], grad_points, grad_gain, True)
+            _ray(ray, starts, points, ts, inside, dirs, gain, density, color, r, degree, bmin, bsize, step, shift,
+                 thr, bg, out, used, grad_out, grad_density[chunk], grad_color[chunk], grad_points, grad_gain, True)
 
 
-def _kernel_args(args, density, colour, points, gain):
+def _kernel_args(args, density, color, points, gain):
     s = args["samples"]
     return (s.starts, np.ascontiguousarray(points.detach().numpy(), np.float32), s.t, s.inside, args["dirs"],
             np.ascontiguousarray(gain.detach().numpy(), np.float32), density.detach().numpy().reshape(-1),
-            colour.detach().numpy(), args["r"], args["degree"], args["bmin"], args["bsize"], args["step"],
+            color.detach().numpy(), args["r"], args["degree"], args["bmin"], args["bsize"], args["step"],
             args["shift"], args["thr"])
 
 
-def _composite(args, density, colour, points, gain, background) -> tuple[np.ndarray, np.ndarray]:
+def _composite(args, density, color, points, gain, background) -> tuple[np.ndarray, np.ndarray]:
     n = len(args["samples"].starts) - 1
     out, used = np.zeros((n, N_LINEAR), np.float32), np.zeros(n, np.int64)
     bg = np.ascontiguousarray(background.detach().numpy(), np.float32)
-    _forward(*_kernel_args(args, density, colour, points, gain), bg, out, used)
+    _forward(*_kernel_args(args, density, color, points, gain), bg, out, used)
     return out, used
 
 
 class _PointsRender(torch.autograd.Function):
-    """``(density (R^3, 1), colour (R^3, C), points (S, 3) canonical, gain (N, 3), background (N, 3))``
+    """``(density (R^3, 1), color (R^3, C), points (S, 3) canonical, gain (N, 3), background (N, 3))``
     -> ``outputs (N, 5)`` (rgb, depth, opacity), ``used (N,)`` samples composited per ray."""
 
     @staticmethod
-    def forward(ctx, density, colour, points, gain, background, args):
-        out, used = _composite(args, density, colour, points, gain, background)
+    def forward(ctx, density, color, points, gain, background, args):
+        out, used = _composite(args, density, color, points, gain, background)
         ctx.args, ctx.out, ctx.used = args, out, used
-        ctx.save_for_backward(density, colour, points, gain)
+        ctx.save_for_backward(density, color, points, gain)
         used = torch.from_numpy(used)
         ctx.mark_non_differentiable(used)
         return torch.from_numpy(out), used
 
     @staticmethod
     def backward(ctx, grad_out, _grad_used):
-        density, colour, points, gain = ctx.saved_tensors
-        grad_d, grad_c = grid_grad_buffers(density, colour)
+        density, color, points, gain = ctx.saved_tensors
+        grad_d, grad_c = grid_grad_buffers(density, color)
         grad_p = np.zeros(tuple(points.shape), np.float32)
         grad_g = np.zeros(tuple(gain.shape), np.float32)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
-        _backward(*_kernel_args(ctx.args, density, colour, points, gain), np.zeros((1, 3), np.float32), ctx.out,
+        _backward(*_kernel_args(ctx.args, density, color, points, gain), np.zeros((1, 3), np.float32), ctx.out,
                   ctx.used, gr, grad_d, grad_c, grad_p, grad_g)
         return (*sum_grid_grads(grad_d, grad_c, density), torch.from_numpy(grad_p), torch.from_numpy(grad_g),
                 background_grad(grad_out, ctx.out), None)
@@ -316,7 +316,7 @@ def render_rays_deformed(field, origins: torch.Tensor, dirs: torch.Tensor, times
     field's ``only_region``, its region decides); ``background`` ``(3,)`` or per ray ``(N, 3)``
     (e.g. an environment map), differentiable. Returns ``rgb (N, 3)``, ``depth (N,)`` (opacity-
     weighted distance, scene units), ``opacity (N,)`` and ``samples_per_ray`` (composited samples,
-    after early termination). Gradients reach the canonical grid's density and colour, Δ's and the
+    after early termination). Gradients reach the canonical grid's density and color, Δ's and the
     appearance gain's parameters, and the background.
     """
     canonical = field.canonical
@@ -341,9 +341,9 @@ def render_rays_deformed(field, origins: torch.Tensor, dirs: torch.Tensor, times
     deform_grad = grad and any(p.requires_grad for p in field.deformation.parameters())
     canon = _displaced(field, samples, times, deform_grad)
     if grad:
-        out, used = _PointsRender.apply(canonical.density, canonical.colour, canon, gain, background, args)
+        out, used = _PointsRender.apply(canonical.density, canonical.color, canon, gain, background, args)
     else:
-        out, used = (torch.from_numpy(a) for a in _composite(args, canonical.density, canonical.colour, canon, gain,
+        out, used = (torch.from_numpy(a) for a in _composite(args, canonical.density, canonical.color, canon, gain,
                                                              background))
     return {"rgb": out[:, :3], "depth": out[:, 3], "opacity": out[:, 4],
             "samples_per_ray": float(used.sum()) / max(n, 1)}
@@ -353,7 +353,7 @@ def render_image_deformed(field, cameras, i: int, time: float, step: float, occu
                           background, early_stop: float = 1e-3, chunk: int = 65536) -> dict[str, np.ndarray]:
     """Camera i at ``time`` in [0, 1] -> ``rgb (H, W, 3)`` in [0, 1], ``depth``, ``opacity (H, W)`` (as
     :func:`~vitrina.render.joint.render_image_joint` of the one object). ``background``: a ``(3,)``
-    colour or a function of unit ray directions ``(N, 3) -> (N, 3)``."""
+    color or a function of unit ray directions ``(N, 3) -> (N, 3)``."""
     return image_from_rays(lambda o, d, bg: render_rays_deformed(field, o, d, torch.full((len(o),), float(time)), step,
                                                                  occupancy, bg, early_stop=early_stop),
                            cameras, i, background, chunk)

@@ -88,7 +88,7 @@ def _basis(dx, dy, dz, degree, basis):
 
 @njit(inline="always", cache=True)
 def _rows(base, corner_off, index, rows):
-    """The 8 corners' rows of density and colour: their flat vertex indices, or through a sparse
+    """The 8 corners' rows of density and color: their flat vertex indices, or through a sparse
     grid's ``index`` (an empty ``index``: the grid is dense)."""
     for c in range(8):
         rows[c] = base + corner_off[c]
@@ -98,9 +98,9 @@ def _rows(base, corner_off, index, rows):
 
 
 @njit(inline="always", fastmath=True, cache=True)
-def _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb):
+def _lookup(density, color, rows, w, basis, ncoef, shift, coef, rgb):
     """One sample's trilinear lookup: returns its raw density plus ``shift`` (the softplus input) and
-    writes its rgb (sigmoid of the SH-weighted colour coefficients) into ``rgb``; ``coef``: scratch."""
+    writes its rgb (sigmoid of the SH-weighted color coefficients) into ``rgb``; ``coef``: scratch."""
     raw = 0.0
     for c in range(8):
         raw += w[c] * density[rows[c]]
@@ -109,7 +109,7 @@ def _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb):
     for c in range(8):
         idx = rows[c]
         for j in range(3 * ncoef):
-            coef[j] += w[c] * colour[idx, j]
+            coef[j] += w[c] * color[idx, j]
     for ch in range(3):
         logit = 0.0
         for j in range(ncoef):
@@ -121,7 +121,7 @@ def _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb):
 @njit(inline="always", fastmath=True, cache=True)
 def _d_raw(gr, total, acc, rgb, t, x, trans_next, step, d_sigma_extra):
     """d loss / d (raw density) of one sample: ``gr`` the ray's output gradient, ``total`` its outputs,
-    ``acc`` its outputs composited up to and including the sample, ``rgb`` the sample's colour,
+    ``acc`` its outputs composited up to and including the sample, ``rgb`` the sample's color,
     ``t`` its distance, ``x`` its softplus input; ``d_sigma_extra``: more d loss / d sigma (the distortion's)."""
     # d loss / d sigma_i = delta * (T_{i+1} g.v_i - g.(total - A_i))
     gv = gr[0] * rgb[0] + gr[1] * rgb[1] + gr[2] * rgb[2] + gr[3] * t + gr[4]
@@ -148,8 +148,8 @@ def _d_distortion(gr, total, acc, t, weight, trans_next, step, w_before, wt_befo
 
 
 @njit(fastmath=True, cache=True)
-def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ, og,
-           step, shift, thr, bg, out, grad_out, grad_density, grad_colour, backward, saved_base, saved):
+def _march(ray, origins, dirs, t_near, t_far, offsets, density, color, index, r, degree, bmin, bsize, occ, og,
+           step, shift, thr, bg, out, grad_out, grad_density, grad_color, backward, saved_base, saved):
     """Forward (``backward=False``: writes ``out[ray]``) or backward (accumulates gradients) of one ray.
 
     The forward also records its first ``saved.shape[1]`` samples (corner index; fx, fy, fz, raw
@@ -182,7 +182,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r
         base, fx, fy, fz = _corners(px, py, pz, bmin, bsize, r)
         _weights(fx, fy, fz, w)
         _rows(base, corner_off, index, rows)
-        x = _lookup(density, colour, rows, w, basis, ncoef, shift, coef, rgb)
+        x = _lookup(density, color, rows, w, basis, ncoef, shift, coef, rgb)
         sigma = softplus(x)
         if not backward and count < saved.shape[1]:
             saved_base[ray, count] = base
@@ -203,7 +203,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r
         acc[4] += weight
         if backward:
             half_g = _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, rows, basis,
-                                 ncoef, grad_density, grad_colour, w_before, wt_before, half_g)
+                                 ncoef, grad_density, grad_color, w_before, wt_before, half_g)
         trans = trans_next
     if not backward:
         for ch in range(3):
@@ -215,7 +215,7 @@ def _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r
 
 @njit(inline="always", fastmath=True, cache=True)
 def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, rows, basis, ncoef,
-                grad_density, grad_colour, w_before, wt_before, half_g):
+                grad_density, grad_color, w_before, wt_before, half_g):
     """Add one sample's share of the gradient (``acc``: outputs composited up to and including it);
     returns the distortion's running sum (see :func:`_d_distortion`)."""
     d_dist = 0.0
@@ -229,12 +229,12 @@ def _accumulate(gr, total, acc, rgb, t, x, weight, trans_next, step, w, rows, ba
         for j in range(ncoef):
             d_coef = d_logit * basis[j]
             for c in range(8):
-                grad_colour[rows[c], ch * ncoef + j] += w[c] * d_coef
+                grad_color[rows[c], ch * ncoef + j] += w[c] * d_coef
     return half_g
 
 
 @njit(fastmath=True, cache=True)
-def _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density, grad_colour, count, saved_base, saved):
+def _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density, grad_color, count, saved_base, saved):
     """The backward of one ray from the samples its forward recorded: the same arithmetic as
     :func:`_march` without the march (empty-space steps, occupancy tests, 32 gathers per sample)."""
     corner_off = corner_offsets(r)
@@ -264,25 +264,25 @@ def _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density, grad
         acc[3] += weight * t
         acc[4] += weight
         half_g = _accumulate(grad_out[ray], out[ray], acc, rgb, t, x, weight, trans_next, step, w, rows, basis,
-                             ncoef, grad_density, grad_colour, w_before, wt_before, half_g)
+                             ncoef, grad_density, grad_color, w_before, wt_before, half_g)
         trans = trans_next
 
 
 @njit(parallel=True, cache=True)
-def _forward(origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ, og, step,
+def _forward(origins, dirs, t_near, t_far, offsets, density, color, index, r, degree, bmin, bsize, occ, og, step,
              shift, thr, bg, out, counts, saved_base, saved):
     dummy_g = np.zeros((1, N_OUT), np.float32)
     dummy_d = np.zeros(1, np.float32)
     dummy_c = np.zeros((1, 1), np.float32)
     for ray in prange(origins.shape[0]):
-        counts[ray] = _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin,
+        counts[ray] = _march(ray, origins, dirs, t_near, t_far, offsets, density, color, index, r, degree, bmin,
                              bsize, occ, og, step, shift, thr, bg, out, dummy_g, dummy_d, dummy_c, False,
                              saved_base, saved)
 
 
 @njit(parallel=True, cache=True)
-def _backward(origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ, og, step,
-              shift, thr, bg, out, grad_out, grad_density, grad_colour, counts, saved_base, saved):
+def _backward(origins, dirs, t_near, t_far, offsets, density, color, index, r, degree, bmin, bsize, occ, og, step,
+              shift, thr, bg, out, grad_out, grad_density, grad_color, counts, saved_base, saved):
     """Rays split into one contiguous chunk per buffer; each chunk accumulates into its own buffer.
     A ray whose samples were all recorded is replayed, a longer one re-marched."""
     n_chunks = grad_density.shape[0]
@@ -290,39 +290,39 @@ def _backward(origins, dirs, t_near, t_far, offsets, density, colour, index, r, 
     for chunk in prange(n_chunks):
         for ray in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
             if counts[ray] <= saved.shape[1]:
-                _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density[chunk], grad_colour[chunk],
+                _replay(ray, dirs, index, r, degree, step, out, grad_out, grad_density[chunk], grad_color[chunk],
                         counts[ray], saved_base, saved)
             else:
-                _march(ray, origins, dirs, t_near, t_far, offsets, density, colour, index, r, degree, bmin, bsize, occ,
-                       og, step, shift, thr, bg, out, grad_out, grad_density[chunk], grad_colour[chunk], True,
+                _march(ray, origins, dirs, t_near, t_far, offsets, density, color, index, r, degree, bmin, bsize, occ,
+                       og, step, shift, thr, bg, out, grad_out, grad_density[chunk], grad_color[chunk], True,
                        saved_base, saved)
 
 
 class _FusedRender(torch.autograd.Function):
-    """``(density (R^3, 1), colour (R^3, C), background (N, 3))`` -> ``outputs (N, 6)`` (rgb, depth,
+    """``(density (R^3, 1), color (R^3, C), background (N, 3))`` -> ``outputs (N, 6)`` (rgb, depth,
     opacity, distortion), ``samples (N,)``. A sparse grid: ``(M + 1, C)`` rows and ``args["index"]``."""
 
     @staticmethod
-    def forward(ctx, density, colour, background, args):
+    def forward(ctx, density, color, background, args):
         n = args["origins"].shape[0]
         out, counts = np.zeros((n, N_OUT), np.float32), np.zeros(n, np.int64)
         bg = np.ascontiguousarray(background.detach().numpy(), dtype=np.float32)
         capacity = args["capacity"]  # samples recorded per ray for the backward (0 when no gradient is wanted)
         saved_base, saved = np.empty((n, capacity), np.int64), np.empty((n, capacity, 8), np.float32)
-        _forward(*_kernel_args(args, density, colour), bg, out, counts, saved_base, saved)
+        _forward(*_kernel_args(args, density, color), bg, out, counts, saved_base, saved)
         ctx.args, ctx.out, ctx.bg, ctx.counts, ctx.saved = args, out, bg, counts, (saved_base, saved)
-        ctx.save_for_backward(density, colour)
+        ctx.save_for_backward(density, color)
         counts = torch.from_numpy(counts)
         ctx.mark_non_differentiable(counts)
         return torch.from_numpy(out), counts
 
     @staticmethod
     def backward(ctx, grad_out, _grad_counts):
-        density, colour = ctx.saved_tensors
+        density, color = ctx.saved_tensors
         buffers = ctx.args["gradient_buffers"]
-        grad_d, grad_c = grid_grad_buffers(density, colour) if buffers is None else buffers.take(density, colour)
+        grad_d, grad_c = grid_grad_buffers(density, color) if buffers is None else buffers.take(density, color)
         gr = np.ascontiguousarray(grad_out.detach().numpy(), dtype=np.float32)
-        _backward(*_kernel_args(ctx.args, density, colour), ctx.bg, ctx.out, gr, grad_d, grad_c, ctx.counts,
+        _backward(*_kernel_args(ctx.args, density, color), ctx.bg, ctx.out, gr, grad_d, grad_c, ctx.counts,
                   *ctx.saved)
         grads = sum_grid_grads(grad_d, grad_c, density, clear=buffers is not None)
         if len(ctx.args["index"]):  # a sparse grid's row 0 is the empty vertex, a constant
@@ -333,12 +333,12 @@ class _FusedRender(torch.autograd.Function):
         return (*grads, background_grad(grad_out, ctx.out), None)
 
 
-def grid_grad_buffers(density: torch.Tensor, colour: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+def grid_grad_buffers(density: torch.Tensor, color: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Zeroed per-thread gradient buffers of a grid, ``(threads, R^3)`` and ``(threads, R^3, C)``: each
     backward chunk of rays accumulates into its own, so no two threads add into the same voxel."""
     n_chunks = numba.get_num_threads()
     return (np.zeros((n_chunks, density.shape[0]), np.float32),
-            np.zeros((n_chunks,) + tuple(colour.shape), np.float32))
+            np.zeros((n_chunks,) + tuple(color.shape), np.float32))
 
 
 class GradientBuffers:
@@ -349,22 +349,22 @@ class GradientBuffers:
     (``zero_grad(set_to_none=True)``), and never accumulate two such backwards into one ``.grad``."""
 
     def __init__(self):
-        self.density = self.colour = None
+        self.density = self.color = None
         self.dirty = False  # a backward took them and did not finish: every thread's buffer needs zeroing
 
-    def take(self, density: torch.Tensor, colour: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    def take(self, density: torch.Tensor, color: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         threads = numba.get_num_threads()
         if (self.density is None or self.density.shape != (threads, density.shape[0])
-                or self.colour.shape != (threads,) + tuple(colour.shape)):
-            self.density, self.colour = grid_grad_buffers(density, colour)
+                or self.color.shape != (threads,) + tuple(color.shape)):
+            self.density, self.color = grid_grad_buffers(density, color)
         elif self.dirty:
             self.density.fill(0.0)
-            self.colour.fill(0.0)
+            self.color.fill(0.0)
         else:  # the others were cleared when summed into the first; it holds the last gradient
             self.density[0].fill(0.0)
-            self.colour[0].fill(0.0)
+            self.color[0].fill(0.0)
         self.dirty = True
-        return self.density, self.colour
+        return self.density, self.color
 
 
 @njit(parallel=True, cache=True)
@@ -382,7 +382,7 @@ def _sum_into_first(grad, clear):
 def sum_grid_grads(grad_d: np.ndarray, grad_c: np.ndarray, density: torch.Tensor,
                    clear: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The buffers of :func:`grid_grad_buffers` summed into the first thread's (the others zeroed with
-    ``clear``): the gradients of density (shaped like it) and colour."""
+    ``clear``): the gradients of density (shaped like it) and color."""
     if grad_d.shape[0] > 1:
         _sum_into_first(grad_d, clear)
         _sum_into_first(grad_c.reshape(grad_c.shape[0], -1), clear)
@@ -394,9 +394,9 @@ def background_grad(grad_out: torch.Tensor, out: np.ndarray) -> torch.Tensor:
     return grad_out[:, :3] * (1.0 - torch.from_numpy(out[:, 4:5]))
 
 
-def _kernel_args(args, density, colour):
+def _kernel_args(args, density, color):
     return (args["origins"], args["dirs"], args["t_near"], args["t_far"], args["offsets"],
-            density.detach().numpy().reshape(-1), colour.detach().numpy(), args["index"], args["r"], args["degree"],
+            density.detach().numpy().reshape(-1), color.detach().numpy(), args["index"], args["r"], args["degree"],
             args["bmin"], args["bsize"], args["occ"], args["g"], args["step"], args["shift"], args["thr"])
 
 
@@ -428,12 +428,12 @@ def render_rays_fused(field, origins: torch.Tensor, dirs: torch.Tensor, step: fl
         "g": occ.resolution, "step": float(step), "shift": float(field.config.density_shift),
         "thr": float(early_stop), "gradient_buffers": gradient_buffers,
         "capacity": SAVED_SAMPLES if torch.is_grad_enabled() and (field.density.requires_grad or
-                                                                   field.colour.requires_grad) else 0,
+                                                                   field.color.requires_grad) else 0,
     }
     if background is None:
         background = torch.zeros(3)
     background = background.expand(len(origins), 3) if background.dim() == 1 else background
-    out, counts = _FusedRender.apply(field.density, field.colour, background, args)
+    out, counts = _FusedRender.apply(field.density, field.color, background, args)
     depth = out[:, 3] if world is None else field.ndc.world_depth(*world, (origins, dirs), out[:, 3], out[:, 4])
     return {"rgb": out[:, :3], "depth": depth, "opacity": out[:, 4], "distortion": out[:, 5],
             "samples_per_ray": float(counts.float().mean()) if len(counts) else 0.0}

@@ -1,11 +1,11 @@
 """Volume rendering of several fields at once (a static scene plus placed dynamic objects), at a time.
 
 Every field is sampled at the same points along each ray and composited as one medium: densities add
-and the colour of a sample is the density-weighted mean of the fields' colours. That is the
+and the color of a sample is the density-weighted mean of the fields' colors. That is the
 emission-absorption model of two media sharing space (absorption sigma_a + sigma_b, emission
 sigma_a c_a + sigma_b c_b), so a surface of either field occludes the other correctly in depth, and
 where one field is empty the other is rendered exactly as alone. The paper's fixed blend
-(``blend=0.95``: colour = 0.95 dynamic + 0.05 static wherever the dynamic object has density) is
+(``blend=0.95``: color = 0.95 dynamic + 0.05 static wherever the dynamic object has density) is
 offered as an option; it ignores how much of each medium a sample holds, so a faint dynamic fringe
 tints the static surface behind it.
 
@@ -70,7 +70,7 @@ class PlacedField:
     def query(self, points: torch.Tensor, times: torch.Tensor, dirs: torch.Tensor | None,
               with_rgb: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
         """World points ``(P, 3)``, times ``(P,)``, unit world ``dirs`` -> density ``(P,)`` per world
-        unit and rgb ``(P, 3)``; zero density (and colour) outside the field's box."""
+        unit and rgb ``(P, 3)``; zero density (and color) outside the field's box."""
         p = self.to_object(points)
         box = self.field.box
         inside = ((p >= box[0]) & (p <= box[1])).all(-1).nonzero()[:, 0]
@@ -80,13 +80,13 @@ class PlacedField:
             return density, rgb
         d = None if dirs is None else (dirs[inside] if self.is_identity else dirs[inside] @ self.rotation)
         if self.dynamic:
-            sigma, colour = self.field.query(p[inside], times[inside], d, with_rgb)
+            sigma, color = self.field.query(p[inside], times[inside], d, with_rgb)
         else:
             sigma = self.field.query_density(p[inside])
-            colour = self.field.query_rgb(p[inside], d) if with_rgb else None
+            color = self.field.query_rgb(p[inside], d) if with_rgb else None
         density = density.index_add(0, inside, sigma / self.scale)
         if with_rgb:
-            rgb = rgb.index_add(0, inside, colour)
+            rgb = rgb.index_add(0, inside, color)
         return density, rgb
 
 
@@ -108,21 +108,21 @@ def union_box(objects: list[PlacedField]) -> torch.Tensor:
     return torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)])
 
 
-def mix(densities: list[torch.Tensor], colours: list[torch.Tensor], blend: float | None = None):
-    """One medium from several: density ``(S,)`` = sum, colour ``(S, 3)`` = density-weighted mean.
+def mix(densities: list[torch.Tensor], colors: list[torch.Tensor], blend: float | None = None):
+    """One medium from several: density ``(S,)`` = sum, color ``(S, 3)`` = density-weighted mean.
 
     ``blend``: the paper's fixed blend instead — the first field is the static scene; where the others
-    have density, colour = ``blend * their colour + (1 - blend) * the static colour``.
+    have density, color = ``blend * their color + (1 - blend) * the static color``.
     """
     if len(densities) == 1:
-        return densities[0], colours[0]
+        return densities[0], colors[0]
     if blend is None:
         total = torch.stack(densities).sum(0)
-        weighted = torch.stack([d[:, None] * c for d, c in zip(densities, colours)]).sum(0)
+        weighted = torch.stack([d[:, None] * c for d, c in zip(densities, colors)]).sum(0)
         return total, weighted / total.clamp(min=1e-10)[:, None]
     dyn = torch.stack(densities[1:]).sum(0)
-    dyn_rgb = torch.stack([d[:, None] * c for d, c in zip(densities[1:], colours[1:])]).sum(0) / dyn.clamp(min=1e-10)[:, None]
-    rgb = torch.where((dyn > 0)[:, None], blend * dyn_rgb + (1 - blend) * colours[0], colours[0])
+    dyn_rgb = torch.stack([d[:, None] * c for d, c in zip(densities[1:], colors[1:])]).sum(0) / dyn.clamp(min=1e-10)[:, None]
+    rgb = torch.where((dyn > 0)[:, None], blend * dyn_rgb + (1 - blend) * colors[0], colors[0])
     return densities[0] + dyn, rgb
 
 

@@ -28,7 +28,7 @@ def image_from_rays(render_rays: Callable[[torch.Tensor, torch.Tensor, torch.Ten
     "depth", "opacity"}`` (any renderer of the :func:`vitrina.render.render_rays` contract) ->
     ``rgb (H, W, 3)`` in [0, 1], ``depth (H, W)`` z-depth (0 where the ray hit nothing), ``opacity (H, W)``.
 
-    ``background``: a ``(3,)`` colour or a function of unit ray directions ``(N, 3) -> (N, 3)``.
+    ``background``: a ``(3,)`` color or a function of unit ray directions ``(N, 3) -> (N, 3)``.
     """
     origins, dirs, z_scale = camera_rays(cameras, i)
     parts = []

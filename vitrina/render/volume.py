@@ -15,7 +15,7 @@ def render_rays(field, origins: torch.Tensor, dirs: torch.Tensor, step: float,
     units: :func:`~vitrina.render.composite.composite`), ``samples_per_ray`` (float).
 
     Two passes: density alone (no gradient) finds where each ray's transmittance falls below
-    ``early_stop``; density and colour, with gradients, are then evaluated only before that point.
+    ``early_stop``; density and color, with gradients, are then evaluated only before that point.
     On opaque products this removes most samples behind the first surface.
     """
     world = None

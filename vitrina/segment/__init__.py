@@ -2,7 +2,7 @@
 
 No learned weights: the masks come from the capture itself. Sparse SfM points give the support plane,
 the product's points and box and whether the support is a stand (:mod:`~vitrina.segment.geometry`);
-GrabCut cuts each image by colour inside the box's projection, and a voxel volume that keeps what
+GrabCut cuts each image by color inside the box's projection, and a voxel volume that keeps what
 most views call product makes the views agree (:mod:`~vitrina.segment.refine`). A user's masks
 always win, and a dataset's own masks are read as they are (:mod:`~vitrina.segment.masks`).
 

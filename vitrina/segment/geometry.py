@@ -8,7 +8,7 @@ and a synthetic watch seen from 2.2.
   the focus) with the most points near the focus: a table, a plinth top, a product's own base plate.
 - The **product** is the connected cluster of points above it holding most points near the focus.
 - The **support patch** is the plane's points connected to the product. It is a **stand** when it
-  looks like the background (most of its points have colours common at the image borders: it
+  looks like the background (most of its points have colors common at the image borders: it
   continues out of the pictures, as a table does) or when it goes down like a pedestal; a flat base
   unlike the background with nothing under it (LEGO's base plate on white) is part of the product.
 """

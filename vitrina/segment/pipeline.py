@@ -43,7 +43,7 @@ class SegmentConfig:
     - ``band``: px of the ring around the volume's silhouette that the second cut may reassign.
     - ``given_weight``: votes of a user's or the dataset's mask in the volume (an automatic one: 1).
     - ``min_points``: fewer scene points than this are triangulated anew from the images.
-    - ``stand_cut``: refine the stand by colour within its prism grown by ``stand_reach`` of its
+    - ``stand_cut``: refine the stand by color within its prism grown by ``stand_reach`` of its
       width (and down to the product's height below the support).
     - ``product_box``: ``(x0, y0, z0, x1, y1, z1)`` scene units, replaces the box found from points.
     - ``use_dataset_masks``: read the dataset's own masks (else compute automatic ones for them).

@@ -1,4 +1,4 @@
-"""Per-image refinement by colour (OpenCV GrabCut) and multi-view consistency (a voxel volume).
+"""Per-image refinement by color (OpenCV GrabCut) and multi-view consistency (a voxel volume).
 
 Images are cut at a reduced working size (``SegmentConfig.work_size`` on the long side): GrabCut's
 time grows with the pixel count, and 400 px lost nothing against 600 px on 20 DTU views (product
@@ -15,10 +15,10 @@ import numpy as np
 from vitrina.cameras import Cameras
 from vitrina.segment.geometry import Box, Stand
 
-COLOUR_BINS = 8  # quantisation per channel for "common colours" (8^3 bins)
-COLOUR_COMMON = 0.002  # a bin holding at least this fraction of the sampled pixels is common
+COLOR_BINS = 8  # quantisation per channel for "common colors" (8^3 bins)
+COLOR_COMMON = 0.002  # a bin holding at least this fraction of the sampled pixels is common
 BORDER_BAND = 0.05  # the border band is this fraction of the short image side
-KNOWN_MIN = 0.01  # the known background must cover this fraction of an image to sample its colours
+KNOWN_MIN = 0.01  # the known background must cover this fraction of an image to sample its colors
 NEAR = 1e-6  # scene units: stand faces are clipped to lie in front of the camera
 
 
@@ -38,14 +38,14 @@ def to_working(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(rgb8, size, interpolation=cv2.INTER_AREA)
 
 
-def common_colours(rgb8: np.ndarray, sample: np.ndarray) -> np.ndarray:
-    """Boolean ``(H, W)``: pixels whose quantised colour is common among the ``sample`` pixels
+def common_colors(rgb8: np.ndarray, sample: np.ndarray) -> np.ndarray:
+    """Boolean ``(H, W)``: pixels whose quantised color is common among the ``sample`` pixels
     (``(H, W)`` bool); all False for an empty sample."""
-    q = (rgb8.astype(np.int64) * COLOUR_BINS) // 256
-    q = (q[..., 0] * COLOUR_BINS + q[..., 1]) * COLOUR_BINS + q[..., 2]
+    q = (rgb8.astype(np.int64) * COLOR_BINS) // 256
+    q = (q[..., 0] * COLOR_BINS + q[..., 1]) * COLOR_BINS + q[..., 2]
     if not sample.any():
         return np.zeros(q.shape, bool)
-    return (np.bincount(q[sample], minlength=COLOUR_BINS ** 3) >= COLOUR_COMMON * sample.sum())[q]
+    return (np.bincount(q[sample], minlength=COLOR_BINS ** 3) >= COLOR_COMMON * sample.sum())[q]
 
 
 def border_band(shape: tuple[int, int]) -> np.ndarray:
@@ -68,13 +68,13 @@ def pixels_of(cameras: Cameras, i: int, points: np.ndarray) -> tuple[np.ndarray,
 
 
 def border_likeness(images: list[np.ndarray], cameras: Cameras, points: np.ndarray) -> float:
-    """Median over views of the fraction of ``points (P, 3)`` in the image whose colour is common in
+    """Median over views of the fraction of ``points (P, 3)`` in the image whose color is common in
     its border band: near 1 for a table that runs out of the pictures, 0 for a base plate on white."""
     scores = []
     for i, rgb8 in enumerate(images):
         col, row, ok = pixels_of(cameras, i, points)
         if ok.any():
-            scores.append(float(np.mean(common_colours(rgb8, border_band(rgb8.shape[:2]))[row[ok], col[ok]])))
+            scores.append(float(np.mean(common_colors(rgb8, border_band(rgb8.shape[:2]))[row[ok], col[ok]])))
     return float(np.median(scores)) if scores else 0.0
 
 
@@ -105,16 +105,16 @@ def first_trimap(rgb8: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.
     """GrabCut trimap ``(H, W)`` of ``cv2.GC_*`` from the product box's projection ``region`` and
     the product's ``seeds``.
 
-    Outside the region is background. Inside, a colour common in the known background (outside
+    Outside the region is background. Inside, a color common in the known background (outside
     the region; its border band when the region fills the image) starts as probable background,
-    any other as probable product: starting the product's colour model with the white of a backdrop,
+    any other as probable product: starting the product's color model with the white of a backdrop,
     or the brown of a table, inside the box made GrabCut keep them (measured: LEGO 0.93 -> 0.99,
     DTU 0.88 -> 0.94 product IoU). ``seeds``: pixels of the product's SfM points, product wherever
     they project (a solid's point lies inside its silhouette, seen or hidden).
     """
     known = ~region if (~region).mean() > KNOWN_MIN else border_band(region.shape)
     trimap = np.where(region, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
-    trimap[region & common_colours(rgb8, known)] = cv2.GC_PR_BGD
+    trimap[region & common_colors(rgb8, known)] = cv2.GC_PR_BGD
     trimap[region & seeds] = cv2.GC_FGD
     return trimap
 
@@ -138,7 +138,7 @@ def grabcut(rgb8: np.ndarray, trimap: np.ndarray, iterations: int) -> np.ndarray
     """OpenCV GrabCut from a trimap of ``cv2.GC_*`` values ``(H, W)`` -> product bool ``(H, W)``.
 
     Only the bounding rectangle of the undecided pixels, with a margin of decided ones for the
-    colour models, is cut (GrabCut's time grows with the pixels it is given).
+    color models, is cut (GrabCut's time grows with the pixels it is given).
     """
     decided = (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
     unsure = (trimap == cv2.GC_PR_FGD) | (trimap == cv2.GC_PR_BGD)
@@ -151,7 +151,7 @@ def grabcut(rgb8: np.ndarray, trimap: np.ndarray, iterations: int) -> np.ndarray
     c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, w)
     crop = np.ascontiguousarray(trimap[r0:r1, c0:c1])
     product, background = np.isin(crop, (cv2.GC_FGD, cv2.GC_PR_FGD)), np.isin(crop, (cv2.GC_BGD, cv2.GC_PR_BGD))
-    if not product.any() or not background.any():  # GrabCut needs pixels for both colour models
+    if not product.any() or not background.any():  # GrabCut needs pixels for both color models
         return decided
     models = np.zeros((1, 65)), np.zeros((1, 65))
     cv2.setRNGSeed(0)  # GrabCut's k-means start draws from OpenCV's global generator: repeatable cuts

@@ -282,7 +282,7 @@ def triangulate_known_poses(scene: Scene, *, max_features: int = 8192, with_dept
 
 
 def scene_points(scene: Scene, frames=None, source: str = "auto", min_points: int = 1):
-    """``(points (P, 3), colours (P, 3) uint8, where)``: the scene's own sparse points (``source``
+    """``(points (P, 3), colors (P, 3) uint8, where)``: the scene's own sparse points (``source``
     "scene", or "auto" when it has ``min_points``), else SfM points triangulated on ``frames`` (default:
     all) with the poses held fixed; ``where`` says which. A failed triangulation is a :class:`CaptureError`."""
     if source == "scene" or (source == "auto" and scene.points is not None and len(scene.points) >= min_points):

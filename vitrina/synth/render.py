@@ -34,13 +34,13 @@ class SynthConfig:
     ``1 + pulse_amount * sin(2 pi pulse_hz s)``, ``s`` in seconds; frame time ``t`` in [0, 1] is
     ``s = t * duration_s``. The camera sweeps ``sweep_deg`` of azimuth against the rotation.
 
-    ``antialias``: n x n colour samples in pixels on a silhouette or shadow edge (textures are
+    ``antialias``: n x n color samples in pixels on a silhouette or shadow edge (textures are
     band-limited, so other pixels need none); depth and labels always come from the pixel centre.
     ``shadows``: hard shadows from the point light. The product's shadow falls on the stand, so for
     an exact "static room + dynamic product" composition ground truth set it False.
     ``specular``: scales the product's Blinn-Phong highlights (0 = Lambertian everywhere; fine
     texture detail still fades with distance, as a camera's pixels average it).
-    ``n_points``: how many exact surface points (with colours) to sample as the sparse cloud.
+    ``n_points``: how many exact surface points (with colors) to sample as the sparse cloud.
     ``seed``: camera jitter and textures.
     """
 
@@ -147,7 +147,7 @@ def clip_cameras(cfg: SynthConfig, n_frames: int) -> Cameras:
 
 # ---- shading -------------------------------------------------------------------------------------
 def _shade(prims: list[Primitive], cfg: SynthConfig, intensity: float, origins, dirs, t, index, part, fx):
-    """sRGB colours ``(R, 3)`` of camera-ray hits, and whether each hit sees the light ``(R,)``."""
+    """sRGB colors ``(R, 3)`` of camera-ray hits, and whether each hit sees the light ``(R,)``."""
     noise = noise_for_seed(cfg.seed)
     points = origins + t[:, None] * dirs
     view = -dirs / np.sqrt(dot3(dirs, dirs))[:, None]
@@ -238,7 +238,7 @@ def render_views(cfg: SynthConfig, cameras: Cameras, time=0.0, with_product: boo
 # ---- scenes --------------------------------------------------------------------------------------
 def _sample_points(cfg, cameras: Cameras, renders: Renders, exclude_product: bool):
     """Exact surface points seen by the cameras (pixel centres back-projected with their depth), as
-    an SfM cloud would give: ``(P, 3)`` world and ``(P, 3)`` uint8 colours."""
+    an SfM cloud would give: ``(P, 3)`` world and ``(P, 3)`` uint8 colors."""
     rng = np.random.default_rng([cfg.seed, 3])
     n, h, w = renders.depths.shape
     flat = rng.choice(n * h * w, size=min(cfg.n_points * 2, n * h * w), replace=False)
@@ -268,7 +268,7 @@ def render_static(cfg: SynthConfig, with_product: bool = True) -> Scene:
     """A phone-like photo capture of the product on its stand (time 0: no rotation, nominal light).
 
     Frames ``0..n_views-1`` form the "train" split, the ``n_test`` extra views the "test" split.
-    ``points`` are ``cfg.n_points`` exact surface points with colours; ``metadata`` holds the config,
+    ``points`` are ``cfg.n_points`` exact surface points with colors; ``metadata`` holds the config,
     the primitives (``Primitive.as_dict``), the light and the stand's corner markers.
     """
     cameras, splits = capture_cameras(cfg)

@@ -94,13 +94,13 @@ def noise_for_seed(seed: int) -> Noise:
 
 # ---- helpers -----------------------------------------------------------------------------------
 def _rgb(*hex_colors: str) -> np.ndarray:
-    """sRGB hex colours -> linear RGB ``(K, 3)`` float32."""
+    """sRGB hex colors -> linear RGB ``(K, 3)`` float32."""
     srgb = np.array([[int(h[i:i + 2], 16) / 255.0 for i in (1, 3, 5)] for h in hex_colors])
     return (srgb**2.2).astype(np.float32)
 
 
 def _mix(a, b, w) -> np.ndarray:
-    """Per-point blend of colours ``a, b: (3,) or (M, 3)`` by ``w: (M,)`` in [0, 1]."""
+    """Per-point blend of colors ``a, b: (3,) or (M, 3)`` by ``w: (M,)`` in [0, 1]."""
     return a + (b - a) * w[:, None]
 
 

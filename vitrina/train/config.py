@@ -47,9 +47,9 @@ class TrainConfig:
     envmap_height: int = 64  # environment map texels from pole to pole
     # optimisation (Adam): rates drop x lr_decay at lr_decays even points of the budget and, over the
     # last `anneal` of it, fall smoothly to anneal_to x themselves
-    lr: float = 0.1  # colour logits (RGB) and the environment map
+    lr: float = 0.1  # color logits (RGB) and the environment map
     density_lr: float | None = 1.5  # raw density; None: lr
-    colour_lr: float | None = None  # the colour grid; None: lr for RGB, lr / 4 view-dependent
+    color_lr: float | None = None  # the color grid; None: lr for RGB, lr / 4 view-dependent
     lr_decay: float = 0.9
     lr_decays: int = 3
     anneal: float = 0.2
@@ -60,7 +60,7 @@ class TrainConfig:
     semantic_weights: tuple | None = None  # L_app weight per class (background, stand, product); None: uniform
     alpha_weight: float = 1.0  # RGBA data: + this x the error of each ray's opacity against its alpha
     tv_density: float = 6e-5  # L_reg: total variation of raw density ...
-    tv_colour: float | None = None  # ... and of colour; None: 6e-4 for RGB, 6e-3 view-dependent
+    tv_color: float | None = None  # ... and of color; None: 6e-4 for RGB, 6e-3 view-dependent
     tv_voxels: int = 20_000  # random voxels (in blocks along z) the TV is taken on per step
     opacity_entropy: float | None = None  # binary entropy of ray opacity; None: 0.05 for an object, else 0
     distortion: float | None = None  # Mip-NeRF 360 distortion; None: 0.1 before an envmap, else 0
@@ -71,7 +71,7 @@ class TrainConfig:
     occupancy_alpha: float = 1e-3  # a cell whose largest per-step alpha is below this is empty
     early_stop: float = 1e-3  # transmittance below which a ray stops
     # priors
-    init_from_points: bool = True  # start density and colour near the sparse points
+    init_from_points: bool = True  # start density and color near the sparse points
     points: Literal["auto", "scene", "triangulate"] = "auto"  # the scene's own, or triangulated (poses fixed)
     geometry_prior: bool = True  # densify the points by Poisson first
     prior: GeometryPriorConfig = dataclass_field(default_factory=GeometryPriorConfig)
@@ -102,7 +102,7 @@ class DynamicTrainConfig(TrainConfig):
     density_lr: float | None = 1.0
     anneal: float = 0.0
     tv_density: float = 6e-4
-    tv_colour: float | None = 6e-3
+    tv_color: float | None = 6e-3
     opacity_entropy: float | None = 0.0
     distortion: float | None = 0.0  # the deformed kernel does not compute it
     ndc: bool = False  # the deformed kernel marches world space
@@ -127,6 +127,6 @@ class DynamicTrainConfig(TrainConfig):
     occupancy_times: int = 6  # times at which the deformed density is probed for occupancy
     dynamic_labels: tuple | None = None  # label values that move (None: "product" if named, else all but 0)
     image_scale: float = 1.0  # resize images and intrinsics on load, e.g. 0.5 for D-NeRF's 800 px
-    matte: bool = False  # the product alone: pixels outside its labels become one constant colour
-    matte_colour: tuple | None = None  # None: chosen far from the product's colours
+    matte: bool = False  # the product alone: pixels outside its labels become one constant color
+    matte_color: tuple | None = None  # None: chosen far from the product's colors
     matte_alpha: float = 0.5  # with the matte: + this x the error of opacity against the product's mask

@@ -25,7 +25,7 @@ class Batch:
     depth_idx: torch.Tensor | None  # (K,) indices of the depth rays, or None
     origins: torch.Tensor  # (n + K, 3)
     dirs: torch.Tensor  # (n + K, 3) unit
-    target: torch.Tensor  # (n, 3) colours
+    target: torch.Tensor  # (n, 3) colors
 
     @property
     def n(self) -> int:
@@ -124,7 +124,7 @@ class TrainData:
     def _setup_ndc(self, points, colors):
         """A forward-facing capture's field in NDC (vitrina.render.ndc): the near plane at 3/4 of the
         nearest sparse points' distance (their 1st percentile), or of the scene box's nearest corner in
-        front without points. Returns the points beyond the near plane (and their colours), in NDC."""
+        front without points. Returns the points beyond the near plane (and their colors), in NDC."""
         from vitrina.render.ndc import NDC
 
         cams = self.scene.cameras[self.train_frames]

@@ -1,11 +1,11 @@
 """Training the dynamic product: the static grid field as canonical space, Δ(x, t) inside the dynamic
-region, the temporal consistency loss L_time (eq. 3) and an optional time-dependent colour gain.
+region, the temporal consistency loss L_time (eq. 3) and an optional time-dependent color gain.
 
 The loop, schedule and priors are the static trainer's; :class:`DynamicModel` changes what a step
 renders (:func:`~vitrina.render.deformed.render_rays_deformed`: Numba march and compositing around Δ in
 PyTorch, per-ray times) and its losses, and adds Δ's optimiser; :class:`DynamicGrowth` and
 :class:`DynamicOccupancy` keep the dynamic region sampled. A dynamic run folder is the static one plus
-``checkpoints/field.pt``'s ``extra["dynamic"]``: Δ's config and weights, the colour gain, the region.
+``checkpoints/field.pt``'s ``extra["dynamic"]``: Δ's config and weights, the color gain, the region.
 """
 from __future__ import annotations
 

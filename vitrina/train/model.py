@@ -1,4 +1,4 @@
-"""The model side of training: the grid field, its background (a constant colour or a learned
+"""The model side of training: the grid field, its background (a constant color or a learned
 environment map) and occupancy, the initialisation from the priors, and the two functions a step
 needs, ``outputs(batch)`` and ``losses(batch, outputs, weights)`` (after nerfstudio's ``get_outputs``
 / ``get_loss_dict``). The dynamic model (:mod:`vitrina.train.dynamic`) overrides those two only.
@@ -47,8 +47,8 @@ class StaticModel:
         self.distortion = self._resolve("distortion", config.distortion, 0.1, [
             ("constant background", self.envmap is None), ("forward-facing capture", data.forward_facing),
             ("the box holds the whole scene", config.box == "points")])
-        self.tv_colour = self._colour_setting("tv_colour", "colour TV", config.tv_colour, 6e-4, 6e-3)
-        self.colour_lr = self._colour_setting("colour_lr", "colour learning rate", config.colour_lr, config.lr,
+        self.tv_color = self._color_setting("tv_color", "color TV", config.tv_color, 6e-4, 6e-3)
+        self.color_lr = self._color_setting("color_lr", "color learning rate", config.color_lr, config.lr,
                                               0.25 * config.lr)
         self.gradient_buffers = GradientBuffers()
 
@@ -86,7 +86,7 @@ class StaticModel:
 
     @torch.no_grad()
     def init_from_points(self, points, colors=None) -> bool:
-        """Start occupied (and denser) only near ``points (P, 3)`` inside the box, with their colours
+        """Start occupied (and denser) only near ``points (P, 3)`` inside the box, with their colors
         (``colors (P, 3)`` uint8, optional). Returns False, and changes nothing, when fewer than 50
         points fall inside it."""
         pts = torch.as_tensor(np.asarray(points), dtype=torch.float32)
@@ -105,7 +105,7 @@ class StaticModel:
         vertex = F.interpolate(near[None, None], size=(r, r, r), mode="trilinear", align_corners=True)[0, 0]
         self.field.density += self.config.init_density * vertex.reshape(-1, 1)
         if colors is not None:
-            # mean colour of the points in each neighbourhood, as the logit the field stores
+            # mean color of the points in each neighbourhood, as the logit the field stores
             rgb = torch.as_tensor(np.asarray(colors), dtype=torch.float32)[inside] / 255.0
             sums = torch.zeros(g ** 3, 3).index_add_(0, flat, rgb).T.reshape(1, 3, g, g, g)
             sums, count = (F.avg_pool3d(x, k, 1, self.config.init_radius) for x in (sums, count))
@@ -114,7 +114,7 @@ class StaticModel:
             known = F.interpolate((count > 0).float(), size=(r, r, r), mode="trilinear", align_corners=True) > 0.5
             dc = (self.config.field.sh_degree + 1) ** 2  # channel-major coefficients: DC of channel c at c * dc
             for c in range(3):
-                column = self.field.colour[:, c * dc]
+                column = self.field.color[:, c * dc]
                 column[known.reshape(-1)] = logit[0, c].reshape(-1)[known.reshape(-1)]
         return True
 
@@ -133,27 +133,27 @@ class StaticModel:
         self.resolved[name] = {"value": chosen, "why": why or "default"}
         return chosen
 
-    def _colour_setting(self, name: str, label: str, configured: float | None, rgb: float,
+    def _color_setting(self, name: str, label: str, configured: float | None, rgb: float,
                         view_dependent: float) -> float:
-        """``configured``, or when None the default for the field's colour (RGB or view-dependent)."""
+        """``configured``, or when None the default for the field's color (RGB or view-dependent)."""
         if configured is not None:
             value, why = configured, "configured"
         elif self.config.field.sh_degree > 0:
-            value, why = view_dependent, "view-dependent colour"
+            value, why = view_dependent, "view-dependent color"
         else:
-            value, why = rgb, "RGB colour"
-        self.notes.append(f"{label}: {value:g}" + (" (view-dependent colour)" if why == "view-dependent colour" else ""))
+            value, why = rgb, "RGB color"
+        self.notes.append(f"{label}: {value:g}" + (" (view-dependent color)" if why == "view-dependent color" else ""))
         self.resolved[name] = {"value": value, "why": why}
         return value
 
     # ---- a step ---------------------------------------------------------------------------------------
 
     def parameter_groups(self) -> list[dict]:
-        """Adam's groups: density, colour and the environment map, each with its rate's scale of ``lr``."""
+        """Adam's groups: density, color and the environment map, each with its rate's scale of ``lr``."""
         cfg = self.config
         density_scale = 1.0 if cfg.density_lr is None else cfg.density_lr / cfg.lr
         groups = [{"params": [self.field.density], "lr_scale": density_scale},
-                  {"params": [self.field.colour], "lr_scale": self.colour_lr / cfg.lr}]
+                  {"params": [self.field.color], "lr_scale": self.color_lr / cfg.lr}]
         if self.envmap:
             groups.append({"params": list(self.envmap.parameters()), "lr_scale": 1.0})
         return groups

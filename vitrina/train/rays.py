@@ -1,4 +1,4 @@
-"""All training rays of a scene in memory: origins, unit directions, colours and per-ray priors."""
+"""All training rays of a scene in memory: origins, unit directions, colors and per-ray priors."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -113,7 +113,7 @@ def interrupted(step: int, saved_step: int | None, resume: str, restart: str) ->
 
 def _load_scene(data: Path, config: TrainConfig, train_views, holdout_views):
     """``(scene, train frames, held-out frames, config)``: a clip resized and, with ``matte``, matted
-    (the matte's colour then fixed in the returned config)."""
+    (the matte's color then fixed in the returned config)."""
     from dataclasses import replace
 
     if not isinstance(config, DynamicTrainConfig):
@@ -122,8 +122,8 @@ def _load_scene(data: Path, config: TrainConfig, train_views, holdout_views):
     scene = load_dynamic_scene(data, config.image_scale)
     train, holdout = choose_views(scene, train_views, holdout_views)
     if config.matte:
-        scene = matte_scene(scene, dynamic_labels(scene, config.dynamic_labels), config.matte_colour, data, train)
-        config = replace(config, matte_colour=tuple(float(c) for c in scene.background), background="constant")
+        scene = matte_scene(scene, dynamic_labels(scene, config.dynamic_labels), config.matte_color, data, train)
+        config = replace(config, matte_color=tuple(float(c) for c in scene.background), background="constant")
     return scene, train, holdout, config
 
 
@@ -145,7 +145,7 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
     restart_cmd = f"vitrina train {data}{flag} -o {out} --overwrite"
     scene, train, holdout, config = _load_scene(data, config, train_views, holdout_views)
     if dynamic and config.matte:
-        log(f"matted onto {list(config.matte_colour)}: the product alone, on a constant background")
+        log(f"matted onto {list(config.matte_color)}: the product alone, on a constant background")
     log(f"{scene.format} {'clip' if dynamic else 'scene'}: {len(train)} training {'frames' if dynamic else 'views'}, "
         f"{len(holdout)} held out; budget {config.budget_minutes:g} min / {config.max_steps} steps")
     trainer = (DynamicTrainer if dynamic else Trainer)(scene, config, train, log=lambda record: None)
@@ -234,7 +234,7 @@ def eval_run(run: Path, data: Path | None, split: str, every: int, out: Path) ->
     if isinstance(folder, runs.DynamicRun):
         train = folder.config["train"]
         scene = load_dynamic_scene(data, train.get("image_scale", 1.0),
-                                   train.get("matte_colour") if train.get("matte") else None, train.get("dynamic_labels"))
+                                   train.get("matte_color") if train.get("matte") else None, train.get("dynamic_labels"))
         render_at = folder.renderer()
         render = lambda cameras, i: render_at(cameras, i, float(scene.times[i]))  # noqa: E731
     else:

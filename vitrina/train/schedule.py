@@ -90,7 +90,7 @@ class Growth:
             size = model.occupancy.box[1] - model.occupancy.box[0]
             box = torch.stack([model.occupancy.box[0] + lo * size, model.occupancy.box[0] + hi * size])
         optimizer = trainer.optimizer
-        moments = {name: optimizer.state.get(getattr(model.field, name), {}) for name in ("density", "colour")}
+        moments = {name: optimizer.state.get(getattr(model.field, name), {}) for name in ("density", "color")}
         envmap_state = {p: optimizer.state[p] for p in model.envmap.parameters()} if model.envmap else {}
         keep = self._vertices_near_occupied(model.occupancy, box, resolution, cfg.sparse_margin) \
             if cfg.sparse and occupancy_known else None

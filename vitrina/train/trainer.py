@@ -143,7 +143,7 @@ class Trainer:
         field, r, gamma = model.field, model.field.resolution, weights[2]
         sparse = (field.index, field.vertices) if field.sparse else (None, None)
         tv = add_tv_grad(field.density, r, cfg.tv_voxels, gamma * cfg.tv_density, self.generator, *sparse)
-        tv += add_tv_grad(field.colour, r, cfg.tv_voxels, gamma * model.tv_colour, self.generator, *sparse)
+        tv += add_tv_grad(field.color, r, cfg.tv_voxels, gamma * model.tv_color, self.generator, *sparse)
         self.optimizer.step()
         model.after_step()
         self.step += 1

@@ -103,7 +103,7 @@ function level(d, bin, views, box, where, boxName = 'the scene box') {
   const voxels = brickCount * brickSize ** 3;
   const indirection = view(bin, views, d.indirection, Int32Array, nBricks, `${where}.indirection`);
   for (const b of indirection) check(b >= -1 && b < brickCount, `${where}.indirection points outside the pool`);
-  // optional view-dependent colour: 9 uint8 coefficients a voxel, each min + q / 255 * (max - min)
+  // optional view-dependent color: 9 uint8 coefficients a voxel, each min + q / 255 * (max - min)
   let viewCodes = null, viewMin = null, viewMax = null;
   if ('view' in d) {
     viewMin = vec(d.view_min, 9, `${where}.view_min`);
@@ -153,7 +153,7 @@ function dynamicObject(o, bin, views, where) {
   check(typeof o.name === 'string', `${where}.name must be a string`);
   const box = boxOf(o.box, `${where}.box`);
   const { levels, bands } = levelsOf(o, bin, views, box, where);
-  check(levels.every((lv) => lv.viewCodes === null), `${where}: a dynamic object's levels cannot have view-dependent colour`);
+  check(levels.every((lv) => lv.viewCodes === null), `${where}: a dynamic object's levels cannot have view-dependent color`);
   const transform = vec(o.transform, 16, `${where}.transform`);
   // the player maps world samples into the object by the inverse transform and divides density by
   // the scale; a projective last row or a mirroring (det <= 0) has no meaning there
@@ -286,7 +286,7 @@ export function parseAsset(buffer) {
     }
   }
   check(!(dynamicJson.length && levels.some((lv) => lv.viewCodes !== null)),
-        'view-dependent colour and dynamic objects in one asset: not supported (re-bake)');
+        'view-dependent color and dynamic objects in one asset: not supported (re-bake)');
   for (const [name, sides] of Object.entries(textureSides(levels, dynamic))) {
     check(sides.every((n) => n <= MAX_TEXTURE_3D),
           `the ${name} would be a ${sides.join('x')} texture; this viewer draws at most ${MAX_TEXTURE_3D} texels a side`);

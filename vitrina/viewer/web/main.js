@@ -24,7 +24,7 @@ const CAMERA_EVENT_MS = 250; // vitrina-camera-change fires at most this often (
 const $ = (id) => document.getElementById(id);
 
 // #rgb, #rrggbb (the # optional) or r,g,b in [0, 1] -> [r, g, b] in [0, 1]; null if it is none of these
-export function parseColour(text) {
+export function parseColor(text) {
   const t = String(text).trim().replace(/^#/, '');
   if (/^[0-9a-f]{3}$|^[0-9a-f]{6}$/i.test(t)) {
     const hex = t.length === 3 ? [...t].map((c) => c + c).join('') : t;
@@ -64,10 +64,10 @@ function pageOptions() {
   const scale = Number(options.scale);
   options.scale = options.scale !== null && Number.isFinite(scale) && scale > 0 ? Math.min(Math.max(scale, 0.05), 1) : null;
   if (options.background !== null) {
-    const colour = Array.isArray(options.background) ? parseColour(options.background.join(','))
-      : parseColour(options.background);
-    if (colour === null) console.warn(`background ${options.background}: give #rrggbb or r,g,b in [0, 1]; using the asset's`);
-    options.background = colour;
+    const color = Array.isArray(options.background) ? parseColor(options.background.join(','))
+      : parseColor(options.background);
+    if (color === null) console.warn(`background ${options.background}: give #rrggbb or r,g,b in [0, 1]; using the asset's`);
+    options.background = color;
   }
   return options;
 }

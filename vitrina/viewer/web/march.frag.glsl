@@ -2,7 +2,7 @@
 // One fragment = one ray: the algorithm of the CPU player (vitrina/player/kernel.py), line for line,
 // so that the two check each other (docs/asset-format.md, "Rendering rules").
 //   clip the unit ray to the scene box; samples at t = tNear + (n + 1/2) * step; level k samples
-//   only at n divisible by 2^k; trilinear reads over the bricks (colour renormalised over the
+//   only at n divisible by 2^k; trilinear reads over the bricks (color renormalised over the
 //   corners that exist); LOD by distance with linear blending in bands; empty-space skipping over
 //   skip cells and macro cells that snaps back onto the n grid (so it changes no pixel);
 //   front-to-back compositing that stops at transmittance < uEarlyStop.
@@ -17,7 +17,7 @@
 //     slots", listed at load): the merged voxel at the current time, as float bits;
 //   PASS_ALLOCATE: one fragment per slot: whether the brick holds any dynamic density. Where the
 //     static level has no brick the player adds one only then, and its voxels without density are
-//     stored zeros (black, density 0) that count in the colour weights like any stored voxel;
+//     stored zeros (black, density 0) that count in the color weights like any stored voxel;
 //   neither: the march, reading merged voxels in slot bricks and static ones elsewhere.
 // The renderer compiles this file once per pass, with "#define PASS_..." after the first line, and
 // runs the two passes whenever the time changes (Renderer.setTime), not per frame.
@@ -56,19 +56,19 @@ uniform highp sampler2D uDensity;  // R32F, 256 x slots
 uniform usampler2D uDynamicPool;
 uniform int uSlotCount;
 uniform usampler2D uAllocated;  // per dynamic slot: 1 where the brick holds dynamic density (PASS_ALLOCATE)
-// View-dependent colour (docs/asset-format.md, "View-dependent colour"; only in assets without dynamic
+// View-dependent color (docs/asset-format.md, "View-dependent color"; only in assets without dynamic
 // objects): per voxel of the pool's atlas the 9 coefficient codes, bytes 0-3 in .x, 4-7 in .y, 8 in .z;
 // coefficient 3c + j of level k decodes as uViewMin[3k + c][j] + code / 255 * uViewSpan[3k + c][j]
 uniform bool uHasView;
 uniform usampler3D uView;
 uniform vec3 uViewMin[MAX_LEVELS * 3];
 uniform vec3 uViewSpan[MAX_LEVELS * 3];
-const float VIEW_EPS = 1e-3;  // the diffuse colour is clamped to [eps, 1 - eps] before its logit
+const float VIEW_EPS = 1e-3;  // the diffuse color is clamped to [eps, 1 - eps] before its logit
 
 struct Reading {
   float sigma;
   vec3 rgb;
-  bool valid;  // some corner exists (colour is meaningful)
+  bool valid;  // some corner exists (color is meaningful)
 };
 
 vec3 decodeRgb(uint v, int k) {
@@ -102,15 +102,15 @@ ivec2 tableAt(int i) {
 }
 
 #if !defined(PASS_ALLOCATE)  // (that pass reads uDynamicPool only: it draws into uAllocated)
-// Trilinear (density, colour) of slot k at point p (world, or object space for a canonical level):
+// Trilinear (density, color) of slot k at point p (world, or object space for a canonical level):
 // voxels floor(g) and floor(g) + 1 per axis, g = (p - origin) / voxel - 1/2. Missing voxels read
-// density 0 and drop out of the colour weights. In the march a brick some dynamic region reaches
+// density 0 and drop out of the color weights. In the march a brick some dynamic region reaches
 // reads its merged voxels; PASS_RESAMPLE reads stored voxels only (it writes the merged ones: a
 // texture may not be read where it is drawn into, so that branch is compiled out there).
 // (No all-corners-in-one-brick shortcut as in the player: in SwiftShader's SIMD lanes a branch taken
 // by some fragments of a quad costs both paths, and measured twice as slow.)
-// With uHasView the colour is seen along the unit ray direction `dir`: sigmoid(logit(rgb) + a . dir),
-// a (per channel) interpolated with the colour's weights.
+// With uHasView the color is seen along the unit ray direction `dir`: sigmoid(logit(rgb) + a . dir),
+// a (per channel) interpolated with the color's weights.
 vec3 viewLogit(int brick, ivec3 local, int k, vec3 dir) {
   uvec3 words = texelFetch(uView, atlasTexel(brick, local), 0).xyz;
   vec3 code[3];
@@ -140,7 +140,7 @@ Reading sampleSlot(int k, vec3 p, vec3 dir) {
     ivec2 brick = brickAt(k, i >> uBrickShift);
     ivec3 local = i & mask;
     float s;
-    vec3 colour, logit = vec3(0.0);
+    vec3 color, logit = vec3(0.0);
 #if !defined(PASS_RESAMPLE)
     if (brick.y >= 0) {
       // a brick a dynamic region reaches: the merged voxel of this time; without a static brick it
@@ -149,20 +149,20 @@ Reading sampleSlot(int k, vec3 p, vec3 dir) {
       int index = (brick.y << (3 * uBrickShift)) + (((local.x << uBrickShift) + local.y) << uBrickShift) + local.z;
       uvec4 v = texelFetch(uDynamicPool, tableAt(index), 0);
       s = uintBitsToFloat(v.x);
-      colour = uintBitsToFloat(v.yzw);
+      color = uintBitsToFloat(v.yzw);
     } else
 #endif
     {
       if (brick.x < 0) continue;
       uvec2 v = voxelAt(brick.x, local);
       s = decodeDensity(v.g, k);
-      colour = decodeRgb(v.r, k);
+      color = decodeRgb(v.r, k);
       if (uHasView) logit = viewLogit(brick.x, local, k, dir);
     }
     vec3 wv = mix(1.0 - f, f, vec3(o));
     float w = wv.x * wv.y * wv.z;
     sigma += w * s;
-    rgb += w * colour;
+    rgb += w * color;
     view += w * logit;
     wsum += w;
   }
@@ -343,7 +343,7 @@ uniform vec3 uDispSpan[MAX_DYNAMIC];  // displacement_max - displacement_min
 uniform usampler3D uDisplacement;
 uniform ivec2 uKeyZ[MAX_DYNAMIC];  // texel z of vertex x = 0 of the two keyframes around the clip time
 uniform float uKeyW[MAX_DYNAMIC];  // the second one's weight
-uniform vec3 uGain[MAX_DYNAMIC];  // colour multiplier at the clip time (1 without gains)
+uniform vec3 uGain[MAX_DYNAMIC];  // color multiplier at the clip time (1 without gains)
 uniform int uCanonical[MAX_DYNAMIC];  // slot of the object's canonical level 0
 uniform int uCanonicalLevels[MAX_DYNAMIC];
 
@@ -411,7 +411,7 @@ void main() {
       Reading d = sampleSlot(uCanonical[j] + min(k, uCanonicalLevels[j] - 1), o + displacementAt(j, o), vec3(0.0));
       float sigmaD = d.sigma / uScale[j];  // per world unit
       vec3 rgbD = d.rgb * uGain[j];
-      // one medium: densities add, colours weighted by density (the static colour where both are 0)
+      // one medium: densities add, colors weighted by density (the static color where both are 0)
       float total = sigma + sigmaD;
       if (total > 0.0) rgb = (sigma * rgb + sigmaD * rgbD) / total;
       sigma = total;

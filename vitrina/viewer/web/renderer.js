@@ -247,7 +247,7 @@ export class Renderer {
     if (atlas.some((a) => a * B > limit)) throw new Error(`the asset's ${total} bricks do not fit this GPU's 3D textures (${limit}^3)`);
     const size = atlas.map((a) => a * B);
     const pool = new Uint16Array(size[0] * size[1] * size[2] * 2);
-    // view-dependent colour (static levels only: the reader refuses it beside dynamic objects): the 9
+    // view-dependent color (static levels only: the reader refuses it beside dynamic objects): the 9
     // codes of each voxel packed little-endian into the .x, .y, .z words of an RGBA32UI texel
     const hasView = levels.some((lv) => lv.viewCodes !== null);
     const viewPool = hasView ? new Uint32Array(size[0] * size[1] * size[2] * 4) : new Uint32Array(4);
@@ -463,7 +463,7 @@ export class Renderer {
     return states;
   }
 
-  // the offscreen march target: colour (RGBA8) and samples per ray (R32UI), at least width x height
+  // the offscreen march target: color (RGBA8) and samples per ray (R32UI), at least width x height
   ensureTarget(width, height) {
     const { gl } = this;
     if (this.target && this.target.width >= width && this.target.height >= height) return this.target;
