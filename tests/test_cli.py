@@ -78,3 +78,148 @@ def test_train_refuses_dynamic_only_flags_without_dynamic(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 1 and "--matte, --no-time-loss: only with --dynamic" in err and "\n" not in err
     assert not (tmp_path / "run").exists()
+
+
+# The training flags (vitrina/train/flags.py): each command line below gives the config it gave before the
+# flags were generated from one table (recorded then: what differs from the class's defaults), or its error.
+TRAIN_LINES = {
+    "defaults": [],
+    "budgets": ["--budget-minutes", "2.5", "--max-steps", "300"],
+    "room": ["--box", "points", "--no-ndc", "--sh-degree", "1"],
+    "priors none": ["--priors", "none"],
+    "priors all": ["--priors", "all"],
+    "priors spaced": ["--priors", "init, semantic"],
+    "set after flags": ["--priors", "depth,poisson", "--sh-degree", "1", "--set", "lr=0.2",
+                        "--set", "field.sh_degree=0"],
+    "set text and lists": ["--set", "resolution_schedule=[[0,64],[0.5,128]]", "--set", "box=points"],
+    "dynamic": ["--dynamic"],
+    "dynamic shared flags": ["--dynamic", "--budget-minutes", "3", "--max-steps", "50", "--box", "points",
+                             "--sh-degree", "1", "--matte", "--image-scale", "0.5"],
+    "dynamic box": ["--dynamic", "--dynamic-box=-1,-1,-0.5,1,1,1.5"],
+    "deform everywhere wins": ["--dynamic", "--dynamic-box=-1,-1,-1,1,1,1", "--deform-everywhere", "--no-time-loss"],
+    "dynamic set last": ["--dynamic", "--deform-everywhere", "--set", "region=masks", "--set", "time_weight=0.1"],
+    "dynamic keeps its priors and ndc": ["--dynamic", "--priors", "none", "--no-ndc"],
+    "image scale 1 is no dynamic flag": ["--image-scale", "1.0"],
+    "dynamic-only": ["--matte", "--no-time-loss"],
+    "dynamic-only, all": ["--image-scale", "0.5", "--no-time-loss", "--deform-everywhere", "--dynamic-box",
+                          "0,0,0,1,1,1", "--matte"],
+    "bad priors": ["--priors", "init,foo"],
+    "bad box": ["--dynamic", "--dynamic-box", "1,2,3"],
+    "bad set": ["--set", "speed=2"],
+    "bad set form": ["--set", "lr"],
+}
+TRAIN_CONFIGS = {
+    "defaults": ["TrainConfig", {}],
+    "budgets": ["TrainConfig", {"budget_minutes": 2.5, "max_steps": 300}],
+    "room": ["TrainConfig", {"field.sh_degree": 1, "box": "points", "ndc": False}],
+    "priors none": ["TrainConfig", {"init_from_points": False, "geometry_prior": False}],
+    "priors all": ["TrainConfig", {"semantic_weights": [0.1, 0.2, 0.7], "depth_prior": True}],
+    "priors spaced": ["TrainConfig", {"semantic_weights": [0.1, 0.2, 0.7], "geometry_prior": False}],
+    "set after flags": ["TrainConfig", {"lr": 0.2, "init_from_points": False, "depth_prior": True}],
+    "set text and lists": ["TrainConfig", {"resolution_schedule": [[0, 64], [0.5, 128]], "box": "points"}],
+    "dynamic": ["DynamicTrainConfig", {}],
+    "dynamic shared flags": ["DynamicTrainConfig", {"budget_minutes": 3.0, "max_steps": 50, "field.sh_degree": 1,
+                                                    "box": "points", "image_scale": 0.5, "matte": True}],
+    "dynamic box": ["DynamicTrainConfig", {"region": "box", "region_box": [[-1.0, -1.0, -0.5], [1.0, 1.0, 1.5]]}],
+    "deform everywhere wins": ["DynamicTrainConfig", {"time_weight": 0.0, "region": "scene",
+                                                      "region_box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]}],
+    "dynamic set last": ["DynamicTrainConfig", {"time_weight": 0.1, "region": "masks"}],
+    "dynamic keeps its priors and ndc": ["DynamicTrainConfig", {}],
+    "image scale 1 is no dynamic flag": ["TrainConfig", {}],
+    "dynamic-only": "vitrina train: error: --matte, --no-time-loss: only with --dynamic (a clip with per-frame times)",
+    "dynamic-only, all": "vitrina train: error: --matte, --dynamic-box, --deform-everywhere, --no-time-loss, "
+                         "--image-scale: only with --dynamic (a clip with per-frame times)",
+    "bad priors": "vitrina train: error: --priors init,foo: unknown foo; use all, none or init,poisson,depth,semantic",
+    "bad box": "vitrina train: error: --dynamic-box 1,2,3: expected six numbers x0,y0,z0,x1,y1,z1",
+    "bad set": "vitrina train: error: --set speed=2: unknown setting 'speed'; see docs or the config's fields",
+    "bad set form": "vitrina train: error: --set lr: expected NAME=VALUE, e.g. --set lr=0.2",
+}
+BENCH_LINES = {
+    "off": ["--datasets", "lego", "--priors", "off"],
+    "on": ["--datasets", "lego", "--priors", "on"],
+    "semantic": ["--datasets", "dtu,synth", "--priors", "on", "--semantic-ablation"],
+    "flags": ["--datasets", "synth,fern", "--priors", "both", "--sh-degree", "1", "--appearance-loss", "l1",
+              "--alpha-weight", "0", "--distortion", "0.05", "--no-ndc", "--budget-minutes", "5", "--max-steps",
+              "200", "--set", "lr=0.3", "--set", "field.sh_degree=0"],
+}
+_BENCH_FLAGS = {"budget_minutes": 5.0, "max_steps": 200, "ndc": False, "lr": 0.3, "appearance_loss": "l1",
+                "alpha_weight": 0.0, "distortion": 0.05}
+BENCH_CONFIGS = {
+    "off": [["TrainConfig", {"field.sh_degree": 1, "init_from_points": False}]],
+    "on": [["TrainConfig", {"field.sh_degree": 1, "points": "triangulate"}]],
+    "semantic": [["TrainConfig", {"field.sh_degree": 1, "points": "triangulate"}],
+                 ["TrainConfig", {"field.sh_degree": 1, "semantic_weights": [0.1, 0.2, 0.7], "points": "triangulate"}],
+                 ["TrainConfig", {}], ["TrainConfig", {"semantic_weights": [0.1, 0.2, 0.7]}]],
+    "flags": [["TrainConfig", _BENCH_FLAGS | {"init_from_points": False}], ["TrainConfig", _BENCH_FLAGS],
+              ["TrainConfig", _BENCH_FLAGS | {"init_from_points": False}],
+              ["TrainConfig", _BENCH_FLAGS | {"points": "triangulate"}]],
+}
+
+
+def _changes(config) -> tuple[str, dict]:
+    """A config as its class and its settings that differ from the class's defaults (dotted names)."""
+    from vitrina.configs import to_dict
+
+    def flat(data, prefix=""):
+        out = {}
+        for key, value in data.items():
+            out |= flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value}
+        return out
+
+    got, default = flat(to_dict(config)), flat(to_dict(type(config)()))
+    return type(config).__name__, {key: value for key, value in got.items() if value != default[key]}
+
+
+def _train_outcome(monkeypatch, capsys, argv):
+    seen = []
+    monkeypatch.setattr("vitrina.train.run.train_run", lambda data, out, config, *a, **k: seen.append(config) or {})
+    code = main(["train", "data", "-o", "run", *argv])
+    err = capsys.readouterr().err.strip()
+    return list(_changes(seen[0])) if code == 0 else err
+
+
+@pytest.mark.parametrize("name", sorted(TRAIN_LINES))
+def test_train_flags_give_the_configs_they_gave(name, monkeypatch, capsys):
+    assert _train_outcome(monkeypatch, capsys, TRAIN_LINES[name]) == TRAIN_CONFIGS[name]
+
+
+def test_run_budget_reaches_the_training_config(monkeypatch, capsys):
+    seen = []
+    monkeypatch.setattr("vitrina.pipeline.run_chain", lambda inp, out, config, force: seen.append(config) or {})
+    monkeypatch.setattr("vitrina.cli._chain_summary", lambda *a: None)
+    assert main(["run", "photos", "-o", "out", "--budget-minutes", "3.5"]) == 0
+    assert list(_changes(seen[0].train)) == ["TrainConfig", {"budget_minutes": 3.5}]
+
+
+def _bench_configs(monkeypatch, tmp_path, argv) -> list:
+    """The training configs bench/static.py builds for ``argv``, each row's, without data or training."""
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    spec = importlib.util.spec_from_file_location("bench_static", Path(__file__).parents[1] / "bench" / "static.py")
+    static = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(static)
+    seen = []
+
+    class Trainer:
+        def __init__(self, scene, config, train, log):
+            seen.append(config)
+            self.config, self.notes, self.distortion, self.ndc, self.initial_loss = config, [], 0.0, None, 0.0
+
+        def fit(self, on_log):
+            return {"seconds": 0.0, "steps": 0, "converged_at": None}
+
+    for name in static.PROTOCOLS:
+        monkeypatch.setitem(static.PROTOCOLS, name, lambda: (SimpleNamespace(points=None), [0], [0], False))
+    monkeypatch.setattr(static, "Trainer", Trainer)
+    monkeypatch.setattr(static, "score", lambda *a: (0.0, 0.0))
+    monkeypatch.setattr(static, "RESULTS", tmp_path)
+    monkeypatch.setattr(sys, "argv", ["static.py", *argv])
+    static.main()
+    return [list(_changes(config)) for config in seen]
+
+
+@pytest.mark.parametrize("name", sorted(BENCH_LINES))
+def test_bench_static_flags_give_the_configs_they_gave(name, monkeypatch, tmp_path, capsys):
+    assert _bench_configs(monkeypatch, tmp_path, BENCH_LINES[name]) == BENCH_CONFIGS[name]
