@@ -603,13 +603,15 @@ def _chain_export_parsers(verbs) -> None:
                      "  vitrina export run/ --format ply -o points.ply\n"
                      "  vitrina export scene.vitrina --format splat -o product.ply --max-splats 500000\n"
                      "  vitrina export scene.vitrina -o product.spz\n"
+                     "  vitrina export scene.vitrina --format glb-splat -o product.glb   # glTF KHR_gaussian_splatting\n"
                      "GLB and splats are +Y up (glTF, splat viewers), one scene unit = 1 m; a point PLY stays in\n"
                      "vitrina's +Z-up frame.")
     export.add_argument("source", type=Path, help="a .vitrina asset or a run folder")
     export.add_argument("-o", "--out", type=Path, required=True, help="the .glb, .ply or .spz file to write")
-    export.add_argument("--format", choices=["glb", "ply", "splat", "spz"],
-                        help="default: from the file name; splat: 3D Gaussian splats as the standard 3DGS PLY; "
-                             "spz: the same splats in Niantic's compressed .spz")
+    export.add_argument("--format", choices=["glb", "ply", "splat", "spz", "glb-splat"],
+                        help="default: from the file name (.glb: the mesh); splat: 3D Gaussian splats as the standard "
+                             "3DGS PLY; spz: the same splats in Niantic's compressed .spz; glb-splat: the same splats "
+                             "as a glTF binary with KHR_gaussian_splatting")
     export.add_argument("--faces", type=int, default=200_000, help="GLB: triangles after simplification (default 200000)")
     export.add_argument("--surface", type=float, default=0.5,
                         help="iso-level as a share of solid matter's density (default 0.5: half-maximum)")
@@ -675,7 +677,7 @@ def cmd_export(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
-    if fmt in ("splat", "spz"):
+    if fmt in ("splat", "spz", "glb-splat"):
         reduced = f" ({summary['reduced']})" if summary["reduced"] else ""
         print(f"{args.out}: {summary['splats']} splats{reduced}, SH degree {summary['sh_degree']}, "
               f"{summary['bytes'] / 2 ** 20:.1f} MiB, {summary['seconds']:.0f} s")

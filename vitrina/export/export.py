@@ -23,16 +23,17 @@ from vitrina.errors import VitrinaError
 from vitrina.export.volume import DensityVolume, load_volume
 from vitrina.outputs import atomic_file, check_file
 
-FORMATS = ("glb", "ply", "splat", "spz")
-# splat: the 3DGS PLY, spz: Niantic's compressed splats (vitrina.export.splat)
-SUFFIXES = {"glb": ".glb", "ply": ".ply", "splat": ".ply", "spz": ".spz"}
+FORMATS = ("glb", "ply", "splat", "spz", "glb-splat")
+# splat: the 3DGS PLY, spz: Niantic's compressed splats, glb-splat: glTF's KHR_gaussian_splatting (vitrina.export.splat)
+SPLAT_FORMATS = ("splat", "spz", "glb-splat")
+SUFFIXES = {"glb": ".glb", "ply": ".ply", "splat": ".ply", "spz": ".spz", "glb-splat": ".glb"}
 SOLID_PERCENTILE = 99.9  # of the samples: the density inside solid matter, robust to a few hot voxels
 Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # row vectors: p @ M.T
 
 
 @dataclass
 class ExportConfig:
-    format: str = "glb"  # "glb" (mesh), "ply" (point cloud) or "splat" (3D Gaussian splats, a PLY)
+    format: str = "glb"  # "glb" (mesh), "ply" (point cloud), "splat" / "spz" / "glb-splat" (3D Gaussian splats)
     faces: int = 200_000  # GLB: triangles after simplification (a WebXR page stays fluid below ~500k)
     surface: float = 0.5  # iso-level as a share of the density of solid matter (99.9th percentile)
     iso: float | None = None  # an explicit iso density per scene unit (overrides ``surface``)
@@ -125,11 +126,11 @@ def export(source: Path, out: Path, config: ExportConfig = ExportConfig(), overw
     source, out = Path(source), Path(out)
     check_file(out, (SUFFIXES[config.format],), overwrite, inputs=[source])
     start = time.perf_counter()
-    if config.format in ("splat", "spz"):
+    if config.format in SPLAT_FORMATS:
         from vitrina.export.splat import export_splats
 
         report = export_splats(source, out, config.level, config.min_opacity, config.max_splats, config.max_memory,
-                               spz=config.format == "spz")
+                               fmt=config.format)
         return {"source": str(source), "out": str(out), "format": config.format, **report, "bytes": out.stat().st_size,
                 "seconds": round(time.perf_counter() - start, 2)}
     volume = load_volume(source, config.level, config.max_memory)

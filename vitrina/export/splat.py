@@ -1,5 +1,7 @@
 """3D Gaussian splats from an asset or a run: the standard 3DGS PLY (INRIA's layout), read by
-SuperSplat / PlayCanvas, Spark (three.js), Babylon.js and the Unity and Unreal splat plug-ins.
+SuperSplat / PlayCanvas, Spark (three.js), Babylon.js and the Unity and Unreal splat plug-ins; the
+same Gaussians as Niantic's SPZ, or as a binary glTF with Khronos' ``KHR_gaussian_splatting``
+(:func:`write_splat_glb`).
 
 One isotropic Gaussian per occupied voxel (density above the level for ``min_opacity``), at the voxel's
 centre, standard deviation ``SCALE_PER_VOXEL`` voxel sizes,
@@ -32,6 +34,10 @@ SH_C1 = 0.4886025119029199
 SCALE_PER_VOXEL = 0.3
 MAX_OPACITY = 0.995  # a logit needs alpha < 1
 SPLAT_BYTES = 4 * 26 + 96  # a file row (17 or 26 float32) and the arrays that build it, per splat
+# glb-splat, per splat: the arrays above, then the GLB's buffer (23 float32 and COLOR_0's 4 bytes) and
+# pygltflib's copy of it as it packs the file (tracemalloc's peak on the test asset: 327 bytes a splat)
+GLB_SPLAT_BYTES = SPLAT_BYTES + 2 * 96
+GLB_SPLAT_EXTENSION = "KHR_gaussian_splatting"
 
 
 class Splats:
@@ -79,7 +85,7 @@ def splats_from_level(q, level: int, min_opacity: float) -> Splats:
 
 
 def splats_from_asset(path: Path, level: int, min_opacity: float, max_splats: int | None,
-                      max_memory: int | None = None) -> Splats:
+                      max_memory: int | None = None, splat_bytes: int = SPLAT_BYTES) -> Splats:
     from vitrina.asset import read_asset
     from vitrina.memory import check_memory, default_limit
 
@@ -92,7 +98,7 @@ def splats_from_asset(path: Path, level: int, min_opacity: float, max_splats: in
         raise VitrinaError(f"--level {level}: this asset has levels 0 to {len(levels) - 1}")
     q = levels[level]
     voxels = q.brick_count * q.brick_size ** 3  # the decoded level, then a row of the file per voxel at most
-    check_memory(voxels * (16 + (36 if q.view is not None else 0) + SPLAT_BYTES), max_memory or default_limit(),
+    check_memory(voxels * (16 + (36 if q.view is not None else 0) + splat_bytes), max_memory or default_limit(),
                  f"exporting level {level} as splats ({voxels} voxels)", "export a coarser --level")
     splats = splats_from_level(q, level, min_opacity)
     while max_splats is not None and len(splats) > max_splats and splats.level + 1 < len(levels):
@@ -201,10 +207,73 @@ def write_splat_spz(out: Path, splats: Splats) -> None:
         tmp.write_bytes(gzip_with_comment(payload, f"{SIGNATURE} (+Y up, 1 unit = 1 m)"))
 
 
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function undone (IEC 61966-2-1), for glTF's linear ``COLOR_0``."""
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def write_splat_glb(out: Path, splats: Splats) -> None:
+    """A binary glTF of one ``POINTS`` primitive with Khronos' ``KHR_gaussian_splatting`` (the ellipse
+    kernel), built with pygltflib from the arrays the PLY holds (:func:`splat_arrays`), activated as the
+    extension wants them: ``POSITION`` (+Y up, metres, as the PLY), ``KHR_gaussian_splatting:ROTATION``
+    unit quaternions (x, y, z, w), ``:SCALE`` linear standard deviations (the PLY's ``exp(scale)``),
+    ``:OPACITY`` in [0, 1] (the PLY's ``sigmoid(opacity)``), ``:SH_DEGREE_0_COEF_0`` the PLY's ``f_dc``
+    and ``:SH_DEGREE_1_COEF_0..2`` (m = -1, 0, 1; RGB each) its ``f_rest``, the same basis and signs as
+    3DGS: all float VEC3 / VEC4 / SCALAR. ``COLOR_0`` (unsigned byte, normalized) is the fallback for
+    a reader without the extension: the diffuse color decoded to linear, alpha the opacity. Color space
+    ``srgb_rec709_display``: vitrina's colors are the photos' sRGB values. The extension goes in
+    ``extensionsUsed`` only (a reader without it still has the point cloud); the asset's generator is
+    ``vitrina``, which lets ``--overwrite`` replace the file."""
+    import pygltflib as gl
+
+    arrays = splat_arrays(splats)
+    n = len(splats)
+    prefix = f"{GLB_SPLAT_EXTENSION}:"
+    diffuse = np.clip(0.5 + SH_C0 * arrays["sh0"].astype(np.float64), 0.0, 1.0)
+    opacity = 1.0 / (1.0 + np.exp(-arrays["opacities"].astype(np.float64)))
+    color = np.round(np.concatenate([srgb_to_linear(diffuse), opacity[:, None]], 1) * 255).astype(np.uint8)
+    columns = [("POSITION", arrays["means"]), ("COLOR_0", color),
+               (prefix + "ROTATION", arrays["quats"][:, [1, 2, 3, 0]]),  # the PLY's w first, glTF's w last
+               (prefix + "SCALE", np.exp(arrays["scales"].astype(np.float64))),
+               (prefix + "OPACITY", opacity), (prefix + "SH_DEGREE_0_COEF_0", arrays["sh0"])]
+    columns += [(f"{prefix}SH_DEGREE_1_COEF_{m}", arrays["shN"][:, m]) for m in range(arrays["shN"].shape[1])]
+    del arrays, diffuse, color
+    kinds = {1: gl.SCALAR, 3: gl.VEC3, 4: gl.VEC4}
+    accessors, views, blob = [], [], bytearray()
+    for i, (name, values) in enumerate(columns):
+        values = np.ascontiguousarray(values if values.dtype == np.uint8 else values.astype("<f4"))
+        width = 1 if values.ndim == 1 else values.shape[1]
+        views.append(gl.BufferView(buffer=0, byteOffset=len(blob), byteLength=values.nbytes, target=gl.ARRAY_BUFFER))
+        accessor = gl.Accessor(bufferView=i, componentType=gl.UNSIGNED_BYTE if values.dtype == np.uint8 else gl.FLOAT,
+                               normalized=True if values.dtype == np.uint8 else None, count=n, type=kinds[width])
+        if name == "POSITION":  # glTF requires its bounds
+            accessor.min, accessor.max = values.min(0).tolist(), values.max(0).tolist()
+        accessors.append(accessor)
+        blob += values.tobytes()
+        blob += b"\0" * (-len(blob) % 4)
+        columns[i] = (name, None)
+    kernel = {"kernel": "ellipse", "colorSpace": "srgb_rec709_display", "projection": "perspective",
+              "sortingMethod": "cameraDistance"}
+    primitive = gl.Primitive(attributes=gl.Attributes(**{name: i for i, (name, _) in enumerate(columns)}),
+                             mode=gl.POINTS, extensions={GLB_SPLAT_EXTENSION: kernel})
+    about = {"up": "+y (glTF); vitrina's +z turned (x, y, z) -> (x, z, -y)", "level": splats.level,
+             "voxel_size": splats.voxel_size, "sigma_per_voxel": SCALE_PER_VOXEL}
+    gltf = gl.GLTF2(asset=gl.Asset(generator="vitrina", version="2.0", extras={"vitrina": about}),
+                    extensionsUsed=[GLB_SPLAT_EXTENSION], scene=0, scenes=[gl.Scene(nodes=[0])],
+                    nodes=[gl.Node(mesh=0, name="splats")], meshes=[gl.Mesh(primitives=[primitive], name="splats")],
+                    accessors=accessors, bufferViews=views, buffers=[gl.Buffer(byteLength=len(blob))])
+    gltf.set_binary_blob(blob)  # pygltflib packs the GLB from it (one copy)
+    with atomic_file(out) as tmp:  # the generator is what lets --overwrite replace this file
+        gltf.save_binary(str(tmp))
+
+
+WRITERS = {"splat": write_splat_ply, "spz": write_splat_spz, "glb-splat": write_splat_glb}
+
+
 def export_splats(source: Path, out: Path, level: int = 0, min_opacity: float = 0.02, max_splats: int | None = None,
-                  max_memory: int | None = None, spz: bool = False) -> dict:
-    """``vitrina export --format splat`` (a PLY), or ``spz``; ``out`` was checked by the caller. Returns
-    what was written."""
+                  max_memory: int | None = None, fmt: str = "splat") -> dict:
+    """``vitrina export --format splat`` (a PLY), ``spz`` or ``glb-splat``; ``out`` was checked by the
+    caller. Returns what was written."""
     if not 0 < min_opacity < 1:
         raise VitrinaError(f"--min-opacity {min_opacity}: give a value between 0 and 1")
     if max_splats is not None and max_splats < 1:
@@ -213,13 +282,14 @@ def export_splats(source: Path, out: Path, level: int = 0, min_opacity: float = 
     if not source.exists():
         raise VitrinaError(f"{source} does not exist: give a .vitrina asset or a run folder from vitrina train")
     if source.is_file() and source.suffix == ".vitrina":
-        splats = splats_from_asset(source, level, min_opacity, max_splats, max_memory)
+        splats = splats_from_asset(source, level, min_opacity, max_splats, max_memory,
+                                   GLB_SPLAT_BYTES if fmt == "glb-splat" else SPLAT_BYTES)
     else:
         splats = splats_from_run(source, min_opacity, max_memory)
     splats = fit(splats, max_splats)
     if not len(splats):
         raise VitrinaError(f"no voxel reaches opacity {min_opacity}: lower --min-opacity")
-    (write_splat_spz if spz else write_splat_ply)(out, splats)
+    WRITERS[fmt](out, splats)
     world = splats.positions
     return {"splats": len(splats), "sh_degree": 0 if splats.view is None else 1, "level": splats.level,
             "voxel_size": splats.voxel_size, "reduced": splats.note or None,
