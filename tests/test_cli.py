@@ -59,10 +59,10 @@ def test_info_table_and_bad_path(data_dir, tmp_path):
 
 
 def test_prior_switches_map_to_the_training_config():
-    from vitrina.cli import _prior_switches
-
     from vitrina.train import SEMANTIC_WEIGHTS
+    from vitrina.train.flags import FLAGS
 
+    _prior_switches = next(row for row in FLAGS if row.name == "--priors").settings
     assert _prior_switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True,
                                       "semantic_weights": SEMANTIC_WEIGHTS}
     assert _prior_switches("none") == {"init_from_points": False, "geometry_prior": False, "depth_prior": False,
@@ -223,3 +223,47 @@ def _bench_configs(monkeypatch, tmp_path, argv) -> list:
 @pytest.mark.parametrize("name", sorted(BENCH_LINES))
 def test_bench_static_flags_give_the_configs_they_gave(name, monkeypatch, tmp_path, capsys):
     assert _bench_configs(monkeypatch, tmp_path, BENCH_LINES[name]) == BENCH_CONFIGS[name]
+
+
+def test_every_training_flag_sets_config_fields_and_defaults_to_theirs():
+    import dataclasses
+
+    from vitrina.cli import build_parser
+    from vitrina.train.flags import FLAGS, setting
+
+    args = build_parser().parse_args(["train", "data", "-o", "run"])
+    for row in FLAGS:
+        config = row.config()
+        for name in row.fields:
+            group = config
+            for part in name.split("."):
+                assert part in {f.name for f in dataclasses.fields(group)}, (row.name, name)
+                group = getattr(group, part)
+        value = getattr(args, row.dest)
+        assert value == row.default_value(), row.name
+        if not row.switch and value is not None:  # the default value gives the config's own settings
+            assert row.settings(value) == {name: setting(config, name) for name in row.fields}, row.name
+    assert [r.name for r in FLAGS if r.only == "dynamic"] == [  # the order of the refusal without --dynamic
+        "--matte", "--dynamic-box", "--deform-everywhere", "--no-time-loss", "--image-scale"]
+
+
+def test_train_help_lists_every_training_flag_with_the_configs_defaults(capsys):
+    from vitrina.train.flags import FLAGS
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    for flag in [row.name for row in FLAGS] + ["--dynamic", "--set"]:
+        assert f" {flag} " in out, flag
+    for text in ("wall-clock training budget (default 10)", "step budget (default 100000)", "--box {scene,points}",
+                 "--sh-degree {0,1}", "(default: init,poisson)", "--dynamic: resize images on load, e.g. 0.5 for "
+                 "D-NeRF's 800 px (default 1)", "--dynamic-box x0,y0,z0,x1,y1,z1"):
+        assert text in out, text
+
+
+def test_verbs_other_than_train_and_run_start_without_torch(tmp_path):
+    code = ("import sys; from vitrina.cli import main; main(['info', sys.argv[1]]); "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "missing")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.stdout.strip() == "False", out.stderr

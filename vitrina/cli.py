@@ -36,7 +36,9 @@ EPILOG = """examples:
 """
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(training: bool = True) -> argparse.ArgumentParser:
+    """The ``vitrina`` parser; ``training``: with the training flags of train and run (vitrina/train/flags.py),
+    which import the training configs and with them torch, so other verbs leave them out and start fast."""
     parser = argparse.ArgumentParser(
         prog="vitrina", description="A few phone photos of a product -> a real-time 3D scene for VR.",
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
@@ -77,41 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "  vitrina train scene/ -o run/ --resume")
     train.add_argument("data", type=Path, help="a scene/ or any dataset vitrina reads")
     train.add_argument("-o", "--out", type=Path, required=True, help="run folder to write")
-    train.add_argument("--budget-minutes", type=float, default=10.0, help="wall-clock training budget (default 10)")
-    train.add_argument("--max-steps", type=int, default=100_000, help="step budget (default 100000)")
     train.add_argument("--train-views", help="frames of the train split to use: a slice a:b:c or a list 0,5,10")
     train.add_argument("--holdout-views", help="frames of the train split to hold out and render at the end")
-    train.add_argument("--box", choices=["scene", "points"], default="scene",
-                       help="the field's box: the scene box (default), or around the sparse points, for a room "
-                            "whose walls and floor belong to the scene (e.g. the static side of vitrina compose)")
-    train.add_argument("--no-ndc", action="store_true",
-                       help="a forward-facing capture's field in world space instead of normalised device coordinates "
-                            "(slower and less sharp, but bake, export and compose need it; see README)")
-    train.add_argument("--sh-degree", type=int, choices=[0, 1], default=0,
-                       help="1: view-dependent color (degree-1 spherical harmonics; ~1.8x a step). It pays on glossy "
-                            "products (DTU's skull: +2 dB) and loses elsewhere; the asset keeps it (see README)")
-    train.add_argument("--priors", default="init,poisson", metavar="LIST",
-                       help="priors to use: a comma list of init (start from the points), poisson (densify them), "
-                            "depth (L_geo; needs poisson; off by default, see README), semantic (class weights "
-                            "in L_app); or all, or none (default: init,poisson)")
     train.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     train.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
-    train.add_argument("--dynamic", action="store_true",
-                       help="a clip with per-frame time: canonical grid + deformation field in the dynamic region")
-    train.add_argument("--dynamic-box", metavar="x0,y0,z0,x1,y1,z1",
-                       help="--dynamic: the box the product moves in, scene units (default: from the label maps)")
-    train.add_argument("--deform-everywhere", action="store_true",
-                       help="--dynamic: deformation over the whole scene box (the ablation of the local region)")
-    train.add_argument("--matte", action="store_true",
-                       help="--dynamic: train on the product alone (the rest of each frame, by its label maps, "
-                            "becomes one constant color): for a product that vitrina compose places in another scene")
-    train.add_argument("--no-time-loss", action="store_true", help="--dynamic: without L_time (ablation)")
-    train.add_argument("--image-scale", type=float, default=1.0,
-                       help="--dynamic: resize images on load, e.g. 0.5 for D-NeRF's 800 px (default 1)")
-    train.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                       help="any other training setting (vitrina/train/config.py), e.g. --set lr=0.2 "
-                            "--set field.sh_degree=1 --set resolution_schedule=[[0,64],[0.5,128]]; repeatable")
+    if training:
+        from vitrina.train.flags import add_flags
+
+        add_flags(train)
 
     ev = verbs.choices["eval"]
     ev.epilog = "example:\n  vitrina eval run/ --data ../shared/data/blender_lego_400 --split test --every 8 -o eval/"
@@ -126,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     _compose_parser(verbs)
     _view_parser(verbs)
     _publish_parser(verbs)
-    _chain_export_parsers(verbs)
+    _chain_export_parsers(verbs, training)
     _batch_parser(verbs)
     return parser
 
@@ -143,67 +119,10 @@ def _progress_line(record: dict | str) -> None:
 
 
 def cmd_train(args) -> int:
-    if args.dynamic:
-        return _train_dynamic(args)
-    only_dynamic = [flag for flag, given in (("--matte", args.matte), ("--dynamic-box", args.dynamic_box),
-                                             ("--deform-everywhere", args.deform_everywhere),
-                                             ("--no-time-loss", args.no_time_loss),
-                                             ("--image-scale", args.image_scale != 1.0)) if given]
-    if only_dynamic:
-        raise VitrinaError(f"{', '.join(only_dynamic)}: only with --dynamic (a clip with per-frame times)")
-    from vitrina.configs import override
-    from vitrina.fields.grid import GridFieldConfig
-    from vitrina.train import TrainConfig
+    from vitrina.train.flags import training_config
     from vitrina.train.run import train_run
 
-    config = TrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box, ndc=not args.no_ndc,
-                         field=GridFieldConfig(sh_degree=args.sh_degree), **_prior_switches(args.priors))
-    config = override(config, args.set)
-    summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
-                        args.overwrite, args.checkpoint_every, log=_progress_line)
-    print(json.dumps({"run": str(args.out)} | summary))
-    return 0
-
-
-PRIORS = ("init", "poisson", "depth", "semantic")
-
-
-def _prior_switches(spec: str) -> dict:
-    """``--priors`` -> TrainConfig overrides (the priors ablation's switches)."""
-    chosen = set(PRIORS) if spec == "all" else set() if spec == "none" else {p.strip() for p in spec.split(",")}
-    unknown = chosen - set(PRIORS)
-    if unknown:
-        raise VitrinaError(f"--priors {spec}: unknown {', '.join(sorted(unknown))}; use all, none or {','.join(PRIORS)}")
-    switches = {"init_from_points": "init" in chosen, "geometry_prior": "poisson" in chosen,
-                "depth_prior": "depth" in chosen}
-    from vitrina.train import SEMANTIC_WEIGHTS
-
-    return switches | {"semantic_weights": SEMANTIC_WEIGHTS if "semantic" in chosen else None}
-
-
-def _parse_box(text: str, flag: str) -> tuple:
-    try:
-        values = [float(v) for v in text.split(",")]
-        assert len(values) == 6
-    except (ValueError, AssertionError):
-        raise VitrinaError(f"{flag} {text}: expected six numbers x0,y0,z0,x1,y1,z1") from None
-    return (tuple(values[:3]), tuple(values[3:]))
-
-
-def _train_dynamic(args) -> int:
-    from vitrina.configs import override
-    from vitrina.fields.grid import GridFieldConfig
-    from vitrina.train.dynamic import DynamicTrainConfig
-    from vitrina.train.run import train_run
-
-    region = "scene" if args.deform_everywhere else ("box" if args.dynamic_box else "auto")
-    config = DynamicTrainConfig(budget_minutes=args.budget_minutes, max_steps=args.max_steps, box=args.box,
-                                field=GridFieldConfig(sh_degree=args.sh_degree), region=region,
-                                region_box=_parse_box(args.dynamic_box, "--dynamic-box") if args.dynamic_box else None,
-                                time_weight=0.0 if args.no_time_loss else DynamicTrainConfig.time_weight,
-                                image_scale=args.image_scale, matte=args.matte)
-    config = override(config, args.set)
-    summary = train_run(args.data, args.out, config, args.train_views, args.holdout_views, args.resume,
+    summary = train_run(args.data, args.out, training_config(args), args.train_views, args.holdout_views, args.resume,
                         args.overwrite, args.checkpoint_every, log=_progress_line)
     print(json.dumps({"run": str(args.out)} | summary))
     return 0
@@ -571,7 +490,7 @@ def cmd_process(args) -> int:
     return 0
 
 
-def _chain_export_parsers(verbs) -> None:
+def _chain_export_parsers(verbs, training: bool) -> None:
     run = verbs.choices["run"]
     run.epilog = ("examples:\n  vitrina run photos/ -o out/                  # then open out/report.html\n"
                   "  vitrina run clip.mp4 -o out/ --preset quest2 --budget-minutes 5\n"
@@ -581,7 +500,10 @@ def _chain_export_parsers(verbs) -> None:
     run.add_argument("-o", "--out", type=Path, required=True, help="output folder (scene/, run/, asset, report)")
     run.add_argument("--preset", default="pico4", choices=["pc", "pico4", "quest2"],
                      help="the asset to evaluate and view (all three are baked for the size table; default pico4)")
-    run.add_argument("--budget-minutes", type=float, default=10.0, help="training budget (default 10)")
+    if training:
+        from vitrina.train.flags import add_flags
+
+        add_flags(run, ["--budget-minutes"], overrides=False)
     run.add_argument("--max-size", type=int, default=800, help="long side of the scene's images, px (default 800)")
     run.add_argument("--frames", type=int, default=20, help="frames to take from a video (default 20)")
     run.add_argument("--force", action="store_true", help="redo every stage (default: skip finished ones)")
@@ -641,10 +563,10 @@ def _chain_summary(out: Path, state: dict, as_json: bool) -> None:
 def cmd_run(args) -> int:
     from vitrina.capture import CaptureConfig
     from vitrina.pipeline import RunConfig, run_chain
-    from vitrina.train import TrainConfig
+    from vitrina.train.flags import training_config
 
     config = RunConfig(preset=args.preset, capture=CaptureConfig(max_size=args.max_size, frames=args.frames),
-                       train=TrainConfig(budget_minutes=args.budget_minutes))
+                       train=training_config(args))
     _chain_summary(args.out, run_chain(args.input, args.out, config, force=args.force), args.json)
     return 0
 
@@ -660,8 +582,8 @@ def cmd_demo(args) -> int:
     _chain_summary(args.out, demo(args.out, config, force=args.force), args.json)
     if args.no_view:
         return 0
-    return COMMANDS["view"](build_parser().parse_args(["view", str(args.out / "asset.vitrina"),
-                                                       "--port", str(args.port)]))
+    return COMMANDS["view"](build_parser(training=False).parse_args(["view", str(args.out / "asset.vitrina"),
+                                                                     "--port", str(args.port)]))
 
 
 def cmd_export(args) -> int:
@@ -740,7 +662,9 @@ def main(argv: list[str] | None = None) -> int:
     from vitrina.interrupts import terminate_as_interrupt
 
     terminate_as_interrupt()  # `kill` ends a verb as Ctrl-C does: its checkpoint, one line
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    verb = next((arg for arg in argv if not arg.startswith("-")), None)  # the top level's options take no value
+    parser = build_parser(training=verb in ("train", "run"))
     args = parser.parse_args(argv)
     if args.verb is None:
         parser.print_help()
