@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from vitrina import datasets
-from vitrina.configs import override
+from vitrina.errors import VitrinaError
 from vitrina.evaluate import psnr, ssim
-from vitrina.fields.grid import GridFieldConfig
 from vitrina.train import SEMANTIC_WEIGHTS, TrainConfig, Trainer
+from vitrina.train.flags import add_flags, training_config
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -99,26 +99,21 @@ def save_run(trainer, name: str, train, out: Path) -> None:
     save_run_checkpoint(out, trainer)
 
 
-def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: bool = False,
-        save_dir: Path | None = None, max_steps: int = 100_000, sh_degree: int = 0,
-        appearance_loss: str | None = None, alpha_weight: float | None = None,
-        distortion: float | None = None, ndc: bool = True, sets: list[str] = ()) -> dict:
+def protocol_config(args, name: str, priors: bool, semantic: bool) -> TrainConfig:
+    """One row's training settings: the protocol's, then the flags shared with vitrina train, then --set."""
+    base = {"points": "triangulate" if name != "synth" else "auto"} if priors else \
+        {"init_from_points": False, "depth_prior": False}
+    base |= {"semantic_weights": SEMANTIC_WEIGHTS if semantic else None, "field.sh_degree": PROTOCOL_SH_DEGREE[name]}
+    given = {"appearance_loss": args.appearance_loss, "alpha_weight": args.alpha_weight, "distortion": args.distortion}
+    return training_config(args, base | {key: value for key, value in given.items() if value is not None})
+
+
+def run(name: str, priors: bool, config: TrainConfig, probe_seconds: float, save_dir: Path | None = None) -> dict:
     t0 = time.perf_counter()
     scene, train, test, in_mask = PROTOCOLS[name]()
     if not priors:
         scene.points = None  # LLFF ships points of all 20 images: "off" must not use them
-    config = TrainConfig(budget_minutes=budget, max_steps=max_steps, points="triangulate" if name != "synth" else "auto") \
-        if priors else TrainConfig(budget_minutes=budget, max_steps=max_steps, init_from_points=False, depth_prior=False)
-    config.semantic_weights = SEMANTIC_WEIGHTS if semantic else None
-    config.field = GridFieldConfig(sh_degree=sh_degree)
-    if appearance_loss is not None:
-        config.appearance_loss = appearance_loss
-    if alpha_weight is not None:
-        config.alpha_weight = alpha_weight
-    if distortion is not None:
-        config.distortion = distortion
-    config.ndc = ndc
-    config = override(config, list(sets))  # the same NAME=VALUE settings as vitrina train --set
+    semantic = config.semantic_weights is not None
     trainer = Trainer(scene, config, train, log=lambda r: None)
     load_s = time.perf_counter() - t0
     probes, probe_frames = [], test[:: max(1, len(test) // 2)][:2]
@@ -135,7 +130,7 @@ def run(name: str, priors: bool, budget: float, probe_seconds: float, semantic: 
     final_psnr, final_ssim = score(trainer, scene, test, in_mask)
     probes.append((round(fit["seconds"], 1), score(trainer, scene, probe_frames, in_mask)[0]))
     return {"dataset": name, "views": len(train), "test_views": len(test), "priors": "on" if priors else "off",
-            "semantic": config.semantic_weights is not None, "sh_degree": sh_degree,
+            "semantic": semantic, "sh_degree": config.field.sh_degree,
             "appearance_loss": config.appearance_loss, "alpha_weight": config.alpha_weight,
             "distortion": trainer.distortion, "ndc": trainer.ndc is not None,
             "notes": trainer.notes, "psnr": final_psnr, "ssim": final_ssim, "train_s": round(fit["seconds"], 1),
@@ -152,54 +147,49 @@ def time_to_reach(probes, target: float) -> float | None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--budget-minutes", type=float, default=10.0)
     parser.add_argument("--datasets", default="lego,dtu,fern", help="comma list of: " + ", ".join(PROTOCOLS))
     parser.add_argument("--priors", choices=["on", "off", "both"], default="both")
-    parser.add_argument("--max-steps", type=int, default=100_000,
-                        help="a step budget too (with a large --budget-minutes: comparisons that a loaded machine cannot skew)")
     parser.add_argument("--probe-seconds", type=float, default=30.0)
     parser.add_argument("--semantic-ablation", action="store_true",
                         help="with priors on, also train with the semantic L_app weights 0.1 / 0.2 / 0.7 (the semantic ablation)")
-    parser.add_argument("--sh-degree", type=int, choices=[0, 1], default=None,
-                        help="0: RGB, 1: view-dependent color (degree-1 spherical harmonics, see README); "
-                             "default: each protocol's (lego, dtu 1; fern, synth 0)")
+    flags = add_flags(parser, ["--budget-minutes", "--max-steps", "--sh-degree", "--no-ndc"])  # as vitrina train's, and --set
+    flags["--max-steps"].help += "; with a large --budget-minutes, comparisons that a loaded machine cannot skew"
+    flags["--sh-degree"].default = None
+    flags["--sh-degree"].help += "; default: each protocol's (lego, dtu 1; fern, synth 0)"
     parser.add_argument("--appearance-loss", choices=["mse", "l1"], default=None,
                         help="L_app (default: the trainer's, MSE; see TrainConfig.appearance_loss)")
     parser.add_argument("--alpha-weight", type=float, default=None,
                         help="weight of the opacity-vs-alpha term of L_app on RGBA data (default: the trainer's; 0: off)")
     parser.add_argument("--distortion", type=float, default=None,
                         help="weight of the distortion regulariser (default: the trainer's; 0: off)")
-    parser.add_argument("--no-ndc", action="store_true",
-                        help="train a forward-facing capture (fern) in world space, not in NDC (the baseline of TrainConfig.ndc)")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="any other training setting, as vitrina train --set (e.g. --set lr=0.2)")
     parser.add_argument("--save-runs", type=Path, default=None, metavar="DIR",
                         help="also write each trained field as a run folder DIR/<dataset>-priors-<on|off> (for bench/bake.py)")
     args = parser.parse_args()
     unknown = set(args.datasets.split(",")) - set(PROTOCOLS)
     if unknown:
         parser.error(f"unknown dataset(s) {', '.join(sorted(unknown))}; choose from {', '.join(PROTOCOLS)}")
-    rows = []
+    plan = []  # every run's settings first: a bad flag is one line before any data loads
     for name in args.datasets.split(","):
-        sh_degree = PROTOCOL_SH_DEGREE[name] if args.sh_degree is None else args.sh_degree
         for priors in {"on": [True], "off": [False], "both": [False, True]}[args.priors]:
-            options = dict(save_dir=args.save_runs, max_steps=args.max_steps, sh_degree=sh_degree,
-                           appearance_loss=args.appearance_loss, alpha_weight=args.alpha_weight,
-                           distortion=args.distortion, ndc=not args.no_ndc, sets=args.set)
-            new = [run(name, priors, args.budget_minutes, args.probe_seconds, **options)]
-            if priors and args.semantic_ablation:
-                new.append(run(name, priors, args.budget_minutes, args.probe_seconds, semantic=True, **options))
-            rows += new
-            off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
-            for r in new:
-                reach = time_to_reach(r["probes"], off["probes"][-1][1]) if off and r is not off else None
-                r["time_to_off_final_s"] = reach
-                print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3} semantic {r['semantic']!s:5} "
-                      f"sh {r['sh_degree']} L_app {r['appearance_loss']} alpha {r['alpha_weight']:g} "
-                      f"dist {r['distortion']:g} ndc {r['ndc']!s:5} "
-                      f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
-                      f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
-                      f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
+            semantics = [False, True] if priors and args.semantic_ablation else [False]
+            try:
+                plan.append((name, priors, [protocol_config(args, name, priors, semantic) for semantic in semantics]))
+            except VitrinaError as exc:
+                parser.error(str(exc))
+    rows = []
+    for name, priors, configs in plan:
+        new = [run(name, priors, config, args.probe_seconds, args.save_runs) for config in configs]
+        rows += new
+        off = next((x for x in rows if x["dataset"] == name and x["priors"] == "off"), None)
+        for r in new:
+            reach = time_to_reach(r["probes"], off["probes"][-1][1]) if off and r is not off else None
+            r["time_to_off_final_s"] = reach
+            print(f"{r['dataset']:5} views {r['views']:3} priors {r['priors']:3} semantic {r['semantic']!s:5} "
+                  f"sh {r['sh_degree']} L_app {r['appearance_loss']} alpha {r['alpha_weight']:g} "
+                  f"dist {r['distortion']:g} ndc {r['ndc']!s:5} "
+                  f"PSNR {r['psnr']:6.2f}  SSIM {r['ssim']:.4f}  train {r['train_s']:6.1f}s  steps {r['steps']:6}  "
+                  f"loss@0 {r['loss_step0']:.4f}  reach-off-final {reach if reach is not None else '-'}s  "
+                  f"RSS {r['peak_rss_gb']} GB  load {r['load_avg_end'][0]:.1f}", flush=True)
     RESULTS.mkdir(exist_ok=True)
     out = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "load_avg": os.getloadavg(),
            "budget_minutes": args.budget_minutes, "max_steps": args.max_steps, "rows": rows}
