@@ -58,16 +58,16 @@ def test_info_table_and_bad_path(data_dir, tmp_path):
     assert "Traceback" not in bad.stderr
 
 
-def test_prior_switches_map_to_the_training_config():
+def testswitches_map_to_the_training_config():
     from vitrina.train import SEMANTIC_WEIGHTS
     from vitrina.train.flags import FLAGS
 
-    _prior_switches = next(row for row in FLAGS if row.name == "--priors").settings
-    assert _prior_switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True,
+    switches = next(row for row in FLAGS if row.name == "--priors").settings
+    assert switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True,
                                       "semantic_weights": SEMANTIC_WEIGHTS}
-    assert _prior_switches("none") == {"init_from_points": False, "geometry_prior": False, "depth_prior": False,
+    assert switches("none") == {"init_from_points": False, "geometry_prior": False, "depth_prior": False,
                                        "semantic_weights": None}
-    assert _prior_switches("init, semantic") == {"init_from_points": True, "geometry_prior": False,
+    assert switches("init, semantic") == {"init_from_points": True, "geometry_prior": False,
                                                  "depth_prior": False, "semantic_weights": (0.1, 0.2, 0.7)}
 
 
