@@ -58,17 +58,17 @@ def test_info_table_and_bad_path(data_dir, tmp_path):
     assert "Traceback" not in bad.stderr
 
 
-def testswitches_map_to_the_training_config():
+def test_prior_switches_map_to_the_training_config():
     from vitrina.train import SEMANTIC_WEIGHTS
     from vitrina.train.flags import FLAGS
 
     switches = next(row for row in FLAGS if row.name == "--priors").settings
     assert switches("all") == {"init_from_points": True, "geometry_prior": True, "depth_prior": True,
-                                      "semantic_weights": SEMANTIC_WEIGHTS}
+                               "semantic_weights": SEMANTIC_WEIGHTS}
     assert switches("none") == {"init_from_points": False, "geometry_prior": False, "depth_prior": False,
-                                       "semantic_weights": None}
-    assert switches("init, semantic") == {"init_from_points": True, "geometry_prior": False,
-                                                 "depth_prior": False, "semantic_weights": (0.1, 0.2, 0.7)}
+                                "semantic_weights": None}
+    assert switches("init, semantic") == {"init_from_points": True, "geometry_prior": False, "depth_prior": False,
+                                          "semantic_weights": (0.1, 0.2, 0.7)}
 
 
 def test_train_refuses_dynamic_only_flags_without_dynamic(tmp_path, capsys):
