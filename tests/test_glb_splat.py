@@ -1,7 +1,10 @@
 """glTF splats (`vitrina export --format glb-splat`): a binary glTF with Khronos' KHR_gaussian_splatting
 holding the very Gaussians of the 3DGS PLY (`--format splat`), activated as the extension wants them.
-Read back with pygltflib, checked by the Khronos glTF-Validator and against PlayCanvas' splat-transform,
-which writes the same extension from the PLY (both from npm by tests/splat's lockfile)."""
+Read back with pygltflib, checked by the Khronos glTF-Validator, against PlayCanvas' splat-transform
+(which writes the same extension from the PLY), and drawn by the PlayCanvas engine's reader of the
+extension as Spark draws the PLY (all from npm by tests/splat's lockfile)."""
+import base64
+import io
 import json
 import shutil
 import subprocess
@@ -9,15 +12,20 @@ import subprocess
 import numpy as np
 import pygltflib
 import pytest
+from PIL import Image
 from plyfile import PlyData
 
-from test_splat import glossy_asset, npm_packages  # noqa: F401
+from test_splat import NPM_DIR, ORIGIN, glossy_asset, npm_packages, spark_image  # noqa: F401
+from test_viewer import object_fraction
 from vitrina.asset import read_asset, write_asset
 from vitrina.bake import BakeConfig, bake
 from vitrina.cli import main
 from vitrina.errors import VitrinaError
+from vitrina.evaluate import psnr
 from vitrina.export import Z_UP_TO_Y_UP, ExportConfig, export
-from vitrina.export.splat import GLB_SPLAT_BYTES, SCALE_PER_VOXEL, SH_C0, SH_C1, SPLAT_BYTES, splats_from_asset
+from vitrina.export.splat import (GLB_SPLAT_BYTES, SCALE_PER_VOXEL, SH_C0, SH_C1, SPLAT_BYTES, splats_from_asset,
+                                  write_splat_glb)
+from vitrina.player import orbit_cameras
 
 EXT = "KHR_gaussian_splatting"
 FLOAT, UNSIGNED_BYTE = 5126, 5121
@@ -167,9 +175,11 @@ def test_glb_splat_without_view_dependent_color_has_sh_degree_0(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def validator(npm_packages):  # noqa: F811
-    """tests/splat's packages with the validator: a checkout installed before it joined the lockfile gets it."""
-    if not (npm_packages / "node_modules" / "gltf-validator" / "package.json").exists():
+def splat_packages(npm_packages):  # noqa: F811
+    """tests/splat's packages with this file's own (glTF-Validator, PlayCanvas): a checkout installed before
+    they joined the lockfile gets them."""
+    if not all((npm_packages / "node_modules" / name / "package.json").exists() for name in ("gltf-validator",
+                                                                                            "playcanvas")):
         done = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=npm_packages, capture_output=True, text=True)
         if done.returncode:
             pytest.fail(f"npm ci in {npm_packages} failed: {done.stderr.strip().splitlines()[-1:]}")
@@ -183,14 +193,14 @@ def validate(npm_dir, path) -> dict:
     return json.loads(done.stdout)
 
 
-def test_gltf_validator_finds_no_error_but_the_extension_semantics(validator, glossy_asset, tmp_path):  # noqa: F811
+def test_gltf_validator_finds_no_error_but_the_extension_semantics(splat_packages, glossy_asset, tmp_path):  # noqa: F811
     """glTF-Validator 2.0.0-dev.3.10 (the newest on npm) predates extension-prefixed attribute semantics
     (KhronosGroup/glTF-Validator#252, open): it reports each KHR_gaussian_splatting:* attribute as
     MESH_PRIMITIVE_INVALID_ATTRIBUTE. Every other check (GLB layout, buffers, alignment, accessor bounds
     against the data) passes with no error and no warning."""
     out = tmp_path / "g.glb"
     report = export(glossy_asset, out, ExportConfig(format="glb-splat"), log=lambda *_: None)
-    result = validate(validator, out)
+    result = validate(splat_packages, out)
     issues = result["issues"]
     prefixed = [m for m in issues["messages"] if m["severity"] == 0]
     assert {m["code"] for m in prefixed} == {"MESH_PRIMITIVE_INVALID_ATTRIBUTE"}, prefixed
@@ -209,7 +219,7 @@ def test_gltf_validator_finds_no_error_but_the_extension_semantics(validator, gl
     data[start:start + len(first)] = bad.encode()
     corrupted = tmp_path / "corrupted.glb"
     corrupted.write_bytes(bytes(data))
-    codes = {m["code"] for m in validate(validator, corrupted)["issues"]["messages"] if m["severity"] == 0}
+    codes = {m["code"] for m in validate(splat_packages, corrupted)["issues"]["messages"] if m["severity"] == 0}
     assert "ACCESSOR_MAX_MISMATCH" in codes, codes
 
 
@@ -238,3 +248,62 @@ def test_splat_transform_writes_the_same_glb_from_the_ply(npm_packages, glossy_a
         np.testing.assert_allclose(-theirs[f"{EXT}:SH_DEGREE_1_COEF_{m}"], ours[f"{EXT}:SH_DEGREE_1_COEF_{m}"],
                                    rtol=1e-6, atol=1e-7)
     assert np.abs(ours[f"{EXT}:SH_DEGREE_1_COEF_0"]).max() > 0.1  # nonzero, so the signs were tested
+
+
+def playcanvas_image(browser, glb, cameras, i: int, background) -> tuple[np.ndarray, dict]:
+    """The PlayCanvas engine's picture of ``glb`` (its container loader, KHR_gaussian_splatting to a gsplat
+    component) from camera ``i`` (vitrina's frame, turned into glTF's +Y up), as spark_image draws a PLY."""
+    page = browser.new_page(viewport={"width": int(cameras.width[i]), "height": int(cameras.height[i])})
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+
+    def answer(route):
+        name = route.request.url.removeprefix(ORIGIN).split("?")[0]
+        path = glb if name == glb.name else (NPM_DIR / name).resolve()
+        if path != glb and not path.is_relative_to(NPM_DIR.resolve()) or not path.is_file():
+            return route.fulfill(status=404)
+        kind = {".js": "text/javascript", ".mjs": "text/javascript", ".html": "text/html"}.get(
+            path.suffix, "application/octet-stream")
+        route.fulfill(status=200, body=path.read_bytes(), headers={"Content-Type": kind})
+
+    page.route(ORIGIN + "**", answer)
+    page.goto(ORIGIN + "playcanvas.html")
+    page.wait_for_function("() => window.ready === true")
+    turn = np.eye(4)
+    turn[:3, :3] = Z_UP_TO_Y_UP
+    c2w = turn @ cameras.c2w[i]
+    camera = {"c2w": c2w.T.ravel().tolist(), "fy": float(cameras.fy[i]), "width": int(cameras.width[i]),
+              "height": int(cameras.height[i])}
+    shot = page.evaluate("(args) => window.shot(args)", {"url": glb.name, "camera": camera,
+                                                       "background": [float(v) for v in background]})
+    page.close()
+    assert errors == [], errors
+    png = base64.b64decode(shot.pop("png").split(",", 1)[1])
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")) / 255.0, shot
+
+
+def test_playcanvas_draws_the_glb_as_spark_draws_the_ply(browser, splat_packages, glossy_asset, tmp_path):  # noqa: F811
+    """PlayCanvas 2.24.3 reads the .glb by its own KHR_gaussian_splatting loader; Spark 2.4.0 the PLY: the
+    same picture, view-dependent color included (the glb without its SH terms is far off). At 288x240:
+    the test asset's splats (0.3 voxel) are under half a pixel at 96x80, where PlayCanvas drops them."""
+    glb, ply, diffuse = tmp_path / "g.glb", tmp_path / "g.ply", tmp_path / "diffuse.glb"
+    export(glossy_asset, glb, ExportConfig(format="glb-splat"), log=lambda *_: None)
+    export(glossy_asset, ply, ExportConfig(format="splat"), log=lambda *_: None)
+    flat = splats_from_asset(glossy_asset, 0, 0.02, None)
+    flat.view = None
+    write_splat_glb(diffuse, flat)
+    asset = read_asset(glossy_asset)
+    cams = orbit_cameras(asset.box, 3, 288, 240)
+    scores = []
+    for i in (0, 1):
+        image, shot = playcanvas_image(browser, glb, cams, i, asset.background)
+        assert shot["stable"] and shot["gsplatAssets"] == 1 and shot["gsplatComponents"] == 1, shot
+        assert object_fraction(image, asset.background) > 0.05
+        reference, stable = spark_image(browser, ply, cams, i, asset.background)
+        assert stable
+        scores.append(psnr(image, reference))
+        if i == 0:
+            control = psnr(playcanvas_image(browser, diffuse, cams, i, asset.background)[0], reference)
+    # measured 33.3 and 30.9 dB; the diffuse-only control 21.8 dB
+    assert min(scores) >= 28.0 and control < min(scores) - 5.0, (scores, control)
