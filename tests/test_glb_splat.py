@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 from plyfile import PlyData
 
-from test_splat import NPM_DIR, ORIGIN, glossy_asset, npm_packages, spark_image  # noqa: F401
+from test_splat import NPM_DIR, ORIGIN, glossy_asset, npm_ci, npm_packages, spark_image  # noqa: F401
 from test_viewer import object_fraction
 from vitrina.asset import read_asset, write_asset
 from vitrina.bake import BakeConfig, bake
@@ -178,11 +178,8 @@ def test_glb_splat_without_view_dependent_color_has_sh_degree_0(tmp_path):
 def splat_packages(npm_packages):  # noqa: F811
     """tests/splat's packages with this file's own (glTF-Validator, PlayCanvas): a checkout installed before
     they joined the lockfile gets them."""
-    if not all((npm_packages / "node_modules" / name / "package.json").exists() for name in ("gltf-validator",
-                                                                                            "playcanvas")):
-        done = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=npm_packages, capture_output=True, text=True)
-        if done.returncode:
-            pytest.fail(f"npm ci in {npm_packages} failed: {done.stderr.strip().splitlines()[-1:]}")
+    npm_ci(npm_packages, lambda: all((npm_packages / "node_modules" / name / "package.json").exists()
+                                     for name in ("gltf-validator", "playcanvas")))
     return npm_packages
 
 

@@ -3,9 +3,12 @@ maintained splat renderer (Spark on three.js, from npm by tests/splat's lockfile
 headless Chromium) draws it from the player's camera close to the player's own image; a glossy asset's
 view-dependent color survives as degree-1 spherical harmonics."""
 import base64
+import contextlib
+import fcntl
 import gzip
 import io
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -31,15 +34,34 @@ PLY_FIELDS = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
 TAIL_FIELDS = ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
 
 
+@contextlib.contextmanager
+def npm_lock(folder: Path):
+    """One `npm ci` at a time in ``folder``: pytest-xdist workers share the checkout (a lock on the folder itself)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def npm_ci(folder: Path, installed) -> None:
+    """`npm ci` in ``folder`` from its committed lockfile unless ``installed()`` already holds (checked under
+    the lock: another worker's install may be under way)."""
+    with npm_lock(folder):
+        if installed():
+            return
+        if shutil.which("npm") is None:
+            pytest.fail(f"npm is missing: install Node.js (Debian: apt-get install npm) for the tests using {folder}")
+        done = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=folder, capture_output=True, text=True)
+        if done.returncode:
+            pytest.fail(f"npm ci in {folder} failed: {done.stderr.strip().splitlines()[-1:]}")
+
+
 @pytest.fixture(scope="session")
 def npm_packages() -> Path:
     """tests/splat's packages, installed by `npm ci` from the committed lockfile on first use."""
-    if not SPARK.exists():
-        if shutil.which("npm") is None:
-            pytest.fail("npm is missing: install Node.js (Debian: apt-get install npm) for the splat tests")
-        done = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=NPM_DIR, capture_output=True, text=True)
-        if done.returncode:
-            pytest.fail(f"npm ci in {NPM_DIR} failed: {done.stderr.strip().splitlines()[-1:]}")
+    npm_ci(NPM_DIR, SPARK.exists)
     return NPM_DIR
 
 
