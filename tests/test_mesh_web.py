@@ -14,7 +14,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from test_splat import glossy_asset  # noqa: F401
+from test_splat import glossy_asset, npm_ci  # noqa: F401
 from vitrina.evaluate import psnr
 from vitrina.export import ExportConfig, export
 
@@ -28,12 +28,8 @@ TYPES = {".js": "text/javascript", ".cjs": "text/javascript", ".html": "text/htm
 
 @pytest.fixture(scope="session")
 def model_viewer() -> Path:
-    if not (MODEL_VIEWER.exists() and GLTF_TRANSFORM.exists()):
-        if shutil.which("npm") is None:
-            pytest.fail("npm is missing: install Node.js (Debian: apt-get install npm) for the mesh tests")
-        done = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=NPM_DIR, capture_output=True, text=True)
-        if done.returncode:
-            pytest.fail(f"npm ci in {NPM_DIR} failed: {done.stderr.strip().splitlines()[-1:]}")
+    """tests/mesh's packages (model-viewer, glTF-Transform), by `npm ci` from the lockfile on first use."""
+    npm_ci(NPM_DIR, lambda: MODEL_VIEWER.exists() and GLTF_TRANSFORM.exists())
     return MODEL_VIEWER
 
 
