@@ -1,5 +1,6 @@
 """Export an asset or a trained run to files other tools open: a GLB mesh (marching cubes, vertex
-colors, simplified) or a PLY point cloud.
+colors, simplified), a PLY point cloud, or 3D Gaussian splats (the 3DGS PLY, SPZ, or glTF with
+KHR_gaussian_splatting: vitrina.export.splat).
 
     from vitrina.export import ExportConfig, export
     export("scene.vitrina", "scene.glb", ExportConfig(format="glb", faces=100_000))
