@@ -107,10 +107,15 @@ def test_published_page_draws_plays_turns_and_reports(browser, site, dynamic_ass
         drift = math.degrees(AUTOROTATE_RAD_S) * (time.monotonic() - read)
         page.mouse.move(290, 100, steps=4)
         page.mouse.up()
-        page.wait_for_function("() => window.seen.filter(([t]) => t === 'vitrina-camera-change').length >= 2")
-        time.sleep(0.6)  # past the trailing event; autorotation waits 3 s after the drag
-        moved = events(page, "vitrina-camera-change")
-        after = page.evaluate("() => window.vitrina.viewer.controls.azimuth")
+        # the trailing event, once the moves stop, reports where the drag left the orbit: wait for it (a
+        # loaded machine draws slowly; autorotation waits 3 s after the drag) and read the orbit with it
+        settled = page.wait_for_function(
+            "() => { const c = window.vitrina.viewer.controls;"
+            " const moved = window.seen.filter(([t]) => t === 'vitrina-camera-change');"
+            " const last = moved.length >= 2 && moved[moved.length - 1][1];"
+            " return !c.dragging && last && Math.abs(last.azimuthDeg - c.azimuth * 180 / Math.PI) < 1e-9"
+            " && performance.now() - c.lastInput < 3000 && {after: c.azimuth}; }", timeout=60_000).json_value()
+        moved, after = events(page, "vitrina-camera-change"), settled["after"]
         progress, (load,) = events(page, "vitrina-progress"), events(page, "vitrina-load")
         page.close()
     assert errors == []
