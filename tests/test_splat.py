@@ -2,22 +2,17 @@
 maintained splat renderer (Spark on three.js, from npm by tests/splat's lockfile, in the viewer tests'
 headless Chromium) draws it from the player's camera close to the player's own image; a glossy asset's
 view-dependent color survives as degree-1 spherical harmonics."""
-import base64
-import contextlib
-import fcntl
 import gzip
-import io
 import json
-import os
 import shutil
 import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 from plyfile import PlyData
 
+from _spark import NPM_DIR, ORIGIN, SPARK, npm_install, spark_image  # noqa: F401 (the other tests import them here)
 from test_viewer import object_fraction
 from vitrina.asset import read_asset, write_asset
 from vitrina.bake import BakeConfig, bake
@@ -27,35 +22,16 @@ from vitrina.export import Z_UP_TO_Y_UP, ExportConfig, export
 from vitrina.export.splat import SCALE_PER_VOXEL, SH_C0
 from vitrina.player import PlayerScene, orbit_cameras
 
-NPM_DIR = Path(__file__).with_name("splat")  # package.json + package-lock.json: three, Spark, splat-transform
-SPARK = NPM_DIR / "node_modules" / "@sparkjsdev" / "spark" / "dist" / "spark.module.js"
-ORIGIN = "http://splat.test/"  # no server: Playwright answers every request from tests/splat or the export
 PLY_FIELDS = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
 TAIL_FIELDS = ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
 
 
-@contextlib.contextmanager
-def npm_lock(folder: Path):
-    """One `npm ci` at a time in ``folder``: pytest-xdist workers share the checkout (a lock on the folder itself)."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)
-
-
-def npm_ci(folder: Path, installed) -> None:
-    """`npm ci` in ``folder`` from its committed lockfile unless ``installed()`` already holds (checked under
-    the lock: another worker's install may be under way)."""
-    with npm_lock(folder):
-        if installed():
-            return
-        if shutil.which("npm") is None:
-            pytest.fail(f"npm is missing: install Node.js (Debian: apt-get install npm) for the tests using {folder}")
-        done = subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=folder, capture_output=True, text=True)
-        if done.returncode:
-            pytest.fail(f"npm ci in {folder} failed: {done.stderr.strip().splitlines()[-1:]}")
+def npm_ci(folder, installed) -> None:
+    """`npm ci` in ``folder`` from its committed lockfile unless ``installed()`` already holds (one install at
+    a time across pytest-xdist workers); the test fails with the reason if it cannot."""
+    failure = npm_install(folder, installed)
+    if failure:
+        pytest.fail(failure)
 
 
 @pytest.fixture(scope="session")
@@ -73,37 +49,6 @@ def glossy_asset(tmp_path_factory) -> Path:
     result = bake(glossy_field(40), BakeConfig(resolution=64, samples=4, check_views=2, check_size=48, levels=2),
                   log=lambda *_: None)
     return write_asset(tmp_path_factory.mktemp("glossy") / "glossy.vitrina", result.asset)
-
-
-def spark_image(browser, splat: Path, cameras, i: int, background) -> tuple[np.ndarray, bool]:
-    """Spark's picture of ``splat`` from camera ``i`` (vitrina's frame, turned into the file's +Y up)."""
-    page = browser.new_page(viewport={"width": int(cameras.width[i]), "height": int(cameras.height[i])})
-    errors = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-
-    def answer(route):
-        name = route.request.url.removeprefix(ORIGIN).split("?")[0]
-        path = splat if name == splat.name else (NPM_DIR / name).resolve()
-        if path != splat and not path.is_relative_to(NPM_DIR.resolve()) or not path.is_file():
-            return route.fulfill(status=404)
-        kind = {".js": "text/javascript", ".html": "text/html"}.get(path.suffix, "application/octet-stream")
-        route.fulfill(status=200, body=path.read_bytes(), headers={"Content-Type": kind})
-
-    page.route(ORIGIN + "**", answer)
-    page.goto(ORIGIN + "render.html")
-    page.wait_for_function("() => window.ready === true")
-    turn = np.eye(4)
-    turn[:3, :3] = Z_UP_TO_Y_UP
-    c2w = turn @ cameras.c2w[i]
-    camera = {"c2w": c2w.T.ravel().tolist(), "fy": float(cameras.fy[i]), "width": int(cameras.width[i]),
-              "height": int(cameras.height[i])}
-    shot = page.evaluate("(args) => window.shot(args)", {"url": splat.name, "camera": camera,
-                                                       "background": [float(v) for v in background]})
-    page.close()
-    assert errors == [], errors
-    png = base64.b64decode(shot["png"].split(",", 1)[1])
-    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")) / 255.0, shot["stable"]
 
 
 def test_splat_ply_is_the_standard_3dgs_layout(glossy_asset, tmp_path):
