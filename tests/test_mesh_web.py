@@ -7,6 +7,7 @@ import json
 import shutil
 import struct
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -57,10 +58,25 @@ def show(browser, glb: Path) -> tuple[dict, np.ndarray, list, list]:
     page.route(ORIGIN + "**", answer)
     page.goto(ORIGIN + f"view.html?src={glb.name}")
     outcome = page.evaluate("() => window.outcome")
-    page.wait_for_timeout(1000)  # a few frames after the load
-    shot = np.asarray(Image.open(io.BytesIO(page.locator("#product").screenshot())).convert("RGB")) / 255.0
+    shot = settled_picture(page)
     page.close()
     return outcome, shot, errors, outside
+
+
+def settled_picture(page, wait_s: float = 30.0) -> np.ndarray:
+    """model-viewer's picture (H, W, 3) in [0, 1] once two screenshots 0.5 s apart are the same: it fades
+    the model in over a few frames after the load, and a loaded machine draws them slowly."""
+    def picture():
+        return np.asarray(Image.open(io.BytesIO(page.locator("#product").screenshot())).convert("RGB")) / 255.0
+
+    deadline, previous = time.monotonic() + wait_s, picture()
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(500)
+        current = picture()
+        if np.array_equal(current, previous):
+            return current
+        previous = current
+    pytest.fail(f"model-viewer's picture still changed after {wait_s:.0f} s")
 
 
 def drawn(shot: np.ndarray) -> float:
