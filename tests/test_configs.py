@@ -71,3 +71,25 @@ def test_every_config_class_is_tested():
                     and value.__module__ == module.name:
                 found.add(value)
     assert found <= set(CONFIGS), sorted(c.__name__ for c in found - set(CONFIGS))
+
+
+def test_settings_named_as_older_releases_still_read(tmp_path):
+    """Before the spelling became "color", config.json and the field checkpoint said "colour"
+    (``color_lr`` was ``colour_lr``, ``matte_color`` ``matte_colour``): such runs still read, as they were."""
+    import torch
+
+    from vitrina.checkpoint import load_field, save_field
+    from vitrina.fields.grid import GridField
+
+    old = {"colour_lr": 0.01, "tv_colour": 0.002, "field": {"sh_degree": 1}}
+    assert from_dict(TrainConfig, old) == TrainConfig(color_lr=0.01, tv_color=0.002, field=GridFieldConfig(sh_degree=1))
+    assert from_dict(DynamicTrainConfig, {"matte_colour": [1.0, 0.0, 1.0]}).matte_color == (1.0, 0.0, 1.0)
+    field = GridField(GridFieldConfig(), torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]), 8)
+    with torch.no_grad():
+        field.color.uniform_(-2.0, 2.0)
+    path = save_field(tmp_path / "field.pt", field)
+    state = torch.load(path, weights_only=True)
+    state["colour"] = state.pop("color")  # as an older release wrote it
+    torch.save(state, path)
+    loaded, _, _ = load_field(path)
+    assert torch.equal(loaded.color, field.color)
