@@ -2,6 +2,7 @@
 instance of 2 CPUs. Ctrl-C stops the batch and a rerun continues; a worker killed mid-product is retried
 by Ray and resumes from the chain's records; a rerun of the finished batch redoes nothing. Plus the
 catalogue's validation, which needs no Ray."""
+import dataclasses
 import json
 import os
 import re
@@ -33,7 +34,13 @@ def write_photos(folder: Path, product: str, n: int) -> None:
 
 
 def config(**kw) -> BatchConfig:
-    return BatchConfig(cpus_per_product=1, local_cpus=2, max_retries=2, run=tiny_demo_config().run, **kw)
+    """The tiny demo's chain, trained for 240 steps instead of 80: the Ctrl-C below must land between the
+    grid's last growth and the end of training, a window that 80 steps on an idle machine can close
+    before the batch's cancel reaches the worker."""
+    run = tiny_demo_config().run
+    run = dataclasses.replace(run, train=dataclasses.replace(run.train, max_steps=240, occupancy_warmup=120,
+                                                             occupancy_every=60))
+    return BatchConfig(cpus_per_product=1, local_cpus=2, max_retries=2, run=run, **kw)
 
 
 def product_log(out: Path, name: str) -> str:
@@ -42,13 +49,13 @@ def product_log(out: Path, name: str) -> str:
 
 
 class CtrlCWhenTraining(BatchDisplay):
-    """The batch's display, pressing Ctrl-C once the watch's training has logged step 40 of 80: past the
-    grid's last growth (at 0.4 of the steps), as an interrupt inside a growth saves a field that the
-    resume refuses (the trainer's, not the batch's)."""
+    """The batch's display, pressing Ctrl-C once the watch's training has logged step 100 of 240: past the
+    grid's last growth (at 0.4 of the steps, step 96), as an interrupt inside a growth saves a field that
+    the resume refuses (the trainer's, not the batch's)."""
 
     def update(self, counts, running, eta):
         super().update(counts, running, eta)
-        if re.search(r"step ([4-9]\d|\d{3,}), PSNR", product_log(self.out, "watch")):
+        if re.search(r"step (1\d\d|2[0-3]\d), PSNR", product_log(self.out, "watch")):
             raise KeyboardInterrupt
 
 
