@@ -21,10 +21,11 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 	$(BIN)/python -c "import torch, vitrina; assert torch.__version__.startswith('2.13.0'); import open3d"
 	@touch $(STAMP)
 
-# Two workers (pytest-xdist), each module on one worker so its module fixtures are made once.
+# Two workers (pytest-xdist), each module on one worker so its module fixtures are made once, the
+# longest modules first (tests/conftest.py).
 TEST_WORKERS ?= 2
 test: setup
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadscope
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder
 
 demo: setup
 	$(BIN)/vitrina demo

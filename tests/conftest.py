@@ -38,3 +38,20 @@ def browser():
         chromium = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS)
         yield chromium
         chromium.close()
+
+
+# The modules by their time on this machine, longest first (pytest --durations): pytest-xdist hands out
+# whole modules (make test: --dist loadscope --no-loadscope-reorder) in collection order, and longest-first
+# keeps one worker from starting a long module as the other runs out of work. Others follow, as collected.
+LONGEST_FIRST = ["test_batch", "test_train", "test_ndc", "test_outputs", "test_capture", "test_train_run",
+                 "test_segment", "test_dynamic", "test_asset", "test_bake", "test_fuzz_inputs", "test_viewer",
+                 "test_compose", "test_glb_splat", "test_mesh_web", "test_publish", "test_splat", "test_pipeline"]
+
+
+assert all(Path(__file__).with_name(f"{name}.py").is_file() for name in LONGEST_FIRST), "a renamed test module"
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: each module keeps its order
+
