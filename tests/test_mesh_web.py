@@ -105,7 +105,7 @@ def glb_json(path: Path) -> dict:
 
 
 def test_compressed_glb_draws_the_same_product_in_model_viewer(browser, model_viewer, glossy_asset, tmp_path):  # noqa: F811
-    """`npx @gltf-transform/cli meshopt|draco in.glb out.glb` (the README's commands, glTF-Transform's
+    """`npx @gltf-transform/cli meshopt|draco in.glb out.glb` (docs/exports.md's commands, glTF-Transform's
     defaults): each file is a fraction of the export and model-viewer, with the decoder from
     node_modules (meshoptimizer's, three's Draco), draws it as it draws the uncompressed GLB."""
     glb = tmp_path / "product.glb"
