@@ -84,6 +84,13 @@ def test_demo_report_numbers(demo_out):
     for src in re.findall(r"src='([^']+)'", html):
         assert (demo_out / src).exists(), src
     assert f"{field_psnr:.2f}" in html
+    # the pictures lead (held-out pairs, then the turntable), the numbers follow in one short table, and
+    # the capture's per-photo table is folded
+    first_pair = html.index(f"<img src='{report['held_out']['asset']['frames'][0]['image']}'")
+    assert first_pair < html.index("<video") < html.index("<h2>Numbers</h2>") < html.index("<h2>Capture</h2>")
+    photos = len(report["capture"]["images"])
+    assert f"<details><summary>every photo ({photos})</summary><table>" in html
+    assert html.count("<tr>", html.index("<details>"), html.index("</details>")) == photos + 1
 
 
 def test_rerun_skips_finished_stages_and_redoes_a_missing_one(demo_out, capsys):

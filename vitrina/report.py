@@ -237,11 +237,39 @@ def _fmt(value, digits: int = 2) -> str:
 
 
 def render_html(report: dict) -> str:
-    """One self-contained page (pictures by relative path) from the report's JSON."""
+    """One self-contained page (pictures by relative path) from the report's JSON: the pictures first (the
+    held-out photos beside their renders, the turntable), then the numbers in one short table, then the
+    details (the capture's per-photo table folded, training, bake, sizes, frame times, stages)."""
     parts = ["<!doctype html><meta charset='utf-8'><title>vitrina report</title>",
              "<style>body{font:14px system-ui,sans-serif;margin:24px;max-width:1100px}"
              "table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}"
-             "img,video{max-width:100%}h2{margin-top:28px}</style>", "<h1>vitrina report</h1>"]
+             "img,video{max-width:100%}h2{margin-top:28px}summary{cursor:pointer}</style>", "<h1>vitrina report</h1>"]
+    held, tr = report["held_out"], report["training"]
+    a, tt = held["asset"], report.get("turntable")
+    if a["frames"]:
+        parts.append("<h2>Held-out photos</h2>")
+        parts.append(f"<p>Photos the training never saw: ground truth | asset render | error "
+                     f"(x {report['config']['error_gain']:g}); the renders use {html.escape(a['background'])}.</p>")
+        for f in a["frames"]:
+            parts.append(f"<p>{html.escape(f['frame'])}: PSNR {f['psnr']:.2f} dB, SSIM {f['ssim']:.3f}"
+                         f"<br><img src='{f['image']}'></p>")
+    if tt:
+        parts.append(f"<h2>Turntable</h2><video src='{tt['video']}' controls loop autoplay muted></video>")
+    parts.append("<h2>Numbers</h2>")
+    rows = []
+    if held["field"]:
+        rows.append(["trained field", _fmt(held["field"]["psnr"]), _fmt(held["field"]["ssim"], 4),
+                     held["field"]["frames"], held["field"]["lpips"]])
+    if a["frames"]:
+        rows.append(["baked asset (player)", _fmt(a["psnr"]), _fmt(a["ssim"], 4), len(a["frames"]), "-"])
+    parts.append(_table(rows, ["held-out views", "PSNR, dB", "SSIM", "views", "LPIPS"]))
+    summary = [f"{tr['train_frames']} training views, {tr['holdout_frames']} held out; "
+               f"{tr['summary']['steps']} steps in {_fmt(float(tr['summary']['seconds']), 0)} s of training"]
+    if report["assets"]:
+        summary.append("assets " + ", ".join(f"{name} {v['bytes'] / 2 ** 20:.1f} MiB" for name, v in report["assets"].items()))
+    if a["frames"]:
+        summary.append(f"the CPU player {_fmt(a['ms_mean'], 0)} ms a held-out frame")
+    parts.append(f"<p>{html.escape('; '.join(summary))}.</p>")
     cap = report.get("capture")
     parts.append("<h2>Capture</h2>")
     if cap:
@@ -249,37 +277,20 @@ def render_html(report: dict) -> str:
         parts.append(f"<p>{c['registered']} of {c['images']} photos registered, {c['dropped']} dropped by the checks, "
                      f"{c['not_registered']} not placed by SfM; {cap['sfm']['points']} points, reprojection error "
                      f"{cap['sfm']['mean_reprojection_error_px']:.2f} px.</p>")
-        parts.append(_table([[im["name"], im["status"], im["reason"] or "", _fmt(im["sharpness_relative"])]
-                             for im in cap["images"]], ["photo", "status", "why", "sharpness / median"]))
+        parts.append(f"<details><summary>every photo ({len(cap['images'])})</summary>"
+                     + _table([[im["name"], im["status"], im["reason"] or "", _fmt(im["sharpness_relative"])]
+                               for im in cap["images"]], ["photo", "status", "why", "sharpness / median"])
+                     + "</details>")
     else:
         parts.append("<p>No capture report: the scene did not come from <code>vitrina process</code>.</p>")
-    tr = report["training"]
     parts.append("<h2>Training</h2>")
-    parts.append(f"<p>{tr['train_frames']} training views, {tr['holdout_frames']} held out; "
-                 f"{tr['summary']['steps']} steps in {_fmt(float(tr['summary']['seconds']), 0)} s of training.</p>")
     for key in ("psnr", "loss"):
         if key in tr.get("plots", {}):
             parts.append(f"<img src='{tr['plots'][key]}' alt='{key} against time'>")
-    held = report["held_out"]
-    parts.append("<h2>Metrics (held-out views)</h2>")
-    rows = []
-    if held["field"]:
-        rows.append(["trained field", _fmt(held["field"]["psnr"]), _fmt(held["field"]["ssim"], 4),
-                     held["field"]["frames"], held["field"]["lpips"]])
-    a = held["asset"]
-    if a["frames"]:
-        rows.append(["baked asset (player)", _fmt(a["psnr"]), _fmt(a["ssim"], 4), len(a["frames"]), "-"])
-    parts.append(_table(rows, ["what", "PSNR, dB", "SSIM", "views", "LPIPS"]))
     bake = report.get("bake") or {}
     if bake.get("error_control"):
         parts.append(f"<p>Bake: PSNR of the asset's level 0 against the field {bake['error_control']['psnr_after']} dB "
                      f"(check views); pruning threshold {_fmt(bake['pruning']['sigma_th'], 3)}.</p>")
-    if a["frames"]:
-        parts.append(f"<p>Asset renders use {html.escape(a['background'])}. "
-                     f"Ground truth | asset render | error (x {report['config']['error_gain']:g}):</p>")
-    for f in a["frames"]:
-        parts.append(f"<p>{html.escape(f['frame'])}: PSNR {f['psnr']:.2f} dB, SSIM {f['ssim']:.3f}, "
-                     f"{f['ms']:.0f} ms, {f['samples_per_ray']:.1f} samples/ray<br><img src='{f['image']}'></p>")
     parts.append("<h2>Asset size per preset</h2>")
     parts.append(_table([[name, f"{v['bytes'] / 2 ** 20:.2f} MiB", v["path"]] for name, v in report["assets"].items()],
                         ["preset", "size", "file"]))
@@ -289,13 +300,11 @@ def render_html(report: dict) -> str:
         size = a["frames"][0]["size"]
         timing.append([f"held-out views {size[0]}x{size[1]}", _fmt(a["ms_mean"], 0),
                        _fmt(float(np.mean([f["samples_per_ray"] for f in a["frames"]])), 1)])
-    tt = report.get("turntable")
+        timing += [[f["frame"], _fmt(f["ms"], 0), _fmt(f["samples_per_ray"], 1)] for f in a["frames"]]
     if tt:
         timing.append([f"turntable {tt['size'][0]}x{tt['size'][1]}", _fmt(tt["ms_mean"], 0),
                        _fmt(tt["samples_per_ray_mean"], 1)])
     parts.append(_table(timing, ["views", "ms/frame", "samples/ray"]))
-    if tt:
-        parts.append(f"<h2>Turntable</h2><video src='{tt['video']}' controls loop autoplay muted></video>")
     parts.append("<h2>Stages</h2>")
     parts.append(_table([[name, s.get("status"), _fmt(s.get("seconds"), 1)] for name, s in report["stages"].items()],
                         ["stage", "status", "seconds"]))
