@@ -39,7 +39,7 @@ def from_dict(cls: type[C], data: dict, where: str = "config") -> C:
     """``cls`` from what :func:`to_dict` wrote; unknown keys, wrong types and choices are one line."""
     if not isinstance(data, dict):
         raise VitrinaError(f"{where}: expected an object of {cls.__name__} settings, found {type(data).__name__}")
-    data = current_names(data)
+    data = {current_name(k): v for k, v in data.items()}  # nested configs: their own from_dict renames
     hints = typing.get_type_hints(cls)
     known = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(known))
@@ -48,11 +48,16 @@ def from_dict(cls: type[C], data: dict, where: str = "config") -> C:
     return cls(**{name: _value(hints[name], value, f"{where}.{name}") for name, value in data.items()})
 
 
+def current_name(key):
+    """A setting's name as older vitrina releases wrote it (British "colour") as it is now."""
+    return key.replace("colour", "color") if isinstance(key, str) else key
+
+
 def current_names(data):
-    """``data`` with the settings' names of older vitrina releases (British "colour") as they are now,
-    nested objects included, so old ``config.json`` files and checkpoints still read."""
+    """``data`` (a raw ``config.json``) with :func:`current_name` applied to every key, nested objects
+    included, so old run folders still read."""
     if isinstance(data, dict):
-        return {(k.replace("colour", "color") if isinstance(k, str) else k): current_names(v) for k, v in data.items()}
+        return {current_name(k): current_names(v) for k, v in data.items()}
     if isinstance(data, list):
         return [current_names(v) for v in data]
     return data
