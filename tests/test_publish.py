@@ -17,14 +17,16 @@ from PIL import Image
 
 from test_viewer import HEADSET, camera_json, dynamic_asset, image_of, iwer_script, object_fraction  # noqa: F401
 from vitrina.asset import read_asset
+from vitrina.cameras import focal_from_fov
 from vitrina.cli import main
 from vitrina.evaluate import psnr
 from vitrina.outputs import MARKER
 from vitrina.player import orbit_cameras
 from vitrina.player.dynamic import AnimatedScene
 from vitrina.publish import POSTER_SIZE, publish
+from vitrina.viewer.framing import FOV_X_DEG, framed_orbit, product_box
 
-AUTOROTATE_RAD_S = math.radians(15)  # main.js
+AUTOROTATE_RAD_S = 2 * math.pi / 40  # main.js: a turn in 40 s
 TITLE = 'Watch </title><script>alert("x")</script> & co'
 EVENTS = ("vitrina-progress", "vitrina-load", "vitrina-enter-vr", "vitrina-exit-vr", "vitrina-camera-change",
           "vitrina-error")
@@ -62,7 +64,7 @@ def site(dynamic_asset, tmp_path_factory):  # noqa: F811
     """(web root, the site's URL path under it): published into a sub-folder, as on a shop's host."""
     root = tmp_path_factory.mktemp("www")
     out = root / "products" / "watch"
-    report = publish(dynamic_asset, out, title=TITLE, autorotate=True, log=lambda *_: None)
+    report = publish(dynamic_asset, out, title=TITLE, log=lambda *_: None)  # autorotate and play: the defaults
     assert report["bytes"] == sum(p.stat().st_size for p in out.iterdir())
     return root, "/products/watch/"
 
@@ -89,12 +91,15 @@ def test_published_page_draws_plays_turns_and_reports(browser, site, dynamic_ass
     cams = orbit_cameras(asset.box, 1, 64, 64, elevation_deg=25, distance=3.2)
     reference = AnimatedScene(asset).render(cams, 0, seconds=0.3)["rgb"]
     with StaticServer(root) as origin:
-        page, errors, requests = open_site(browser, origin + path + "?scale=1")
+        # a quarter of the resolution on screen: the view turns and plays, so frames never stop (the
+        # reference image below is rendered at full resolution all the same)
+        page, errors, requests = open_site(browser, origin + path + "?scale=0.25")
         page.wait_for_function("() => window.seen.some(([t]) => t === 'vitrina-load')")
         title = page.title()
         injected = page.evaluate("() => document.querySelectorAll('script').length")
         poster_hidden = page.evaluate("() => document.getElementById('poster').hidden")
         hud = page.evaluate("() => getComputedStyle(document.getElementById('hud')).display")
+        first = page.evaluate("() => ({...window.vitrina.viewer.cameraState(), box: window.vitrina.viewer.productBox})")
         # the moving parts play and the view turns by itself: both without any input
         page.wait_for_function("() => window.vitrina.viewer.time > 0.5 && window.vitrina.viewer.controls.azimuth > 0.05")
         assert events(page, "vitrina-camera-change") == []  # autorotation is not the visitor's move
@@ -108,19 +113,25 @@ def test_published_page_draws_plays_turns_and_reports(browser, site, dynamic_ass
         page.mouse.move(290, 100, steps=4)
         page.mouse.up()
         # the trailing event, once the moves stop, reports where the drag left the orbit: wait for it (a
-        # loaded machine draws slowly; autorotation waits 3 s after the drag) and read the orbit with it
+        # loaded machine draws slowly) and read the orbit with it; autorotation stays off from the press on
         settled = page.wait_for_function(
             "() => { const c = window.vitrina.viewer.controls;"
             " const moved = window.seen.filter(([t]) => t === 'vitrina-camera-change');"
             " const last = moved.length >= 2 && moved[moved.length - 1][1];"
             " return !c.dragging && last && Math.abs(last.azimuthDeg - c.azimuth * 180 / Math.PI) < 1e-9"
-            " && performance.now() - c.lastInput < 3000 && {after: c.azimuth}; }", timeout=60_000).json_value()
+            " && !window.vitrina.viewer.autorotate && {after: c.azimuth}; }", timeout=60_000).json_value()
         moved, after = events(page, "vitrina-camera-change"), settled["after"]
         progress, (load,) = events(page, "vitrina-progress"), events(page, "vitrina-load")
         page.close()
     assert errors == []
     assert title == TITLE and injected == 2  # the title escaped: the config block and main.js, no third
     assert poster_hidden and hud == "none"
+    # the page opens framed on the product as `vitrina view` does (and as the poster is drawn)
+    f = float(focal_from_fov(math.radians(FOV_X_DEG), 320))
+    framed = framed_orbit(product_box(asset), f, 320, 200)
+    np.testing.assert_allclose(first["box"], product_box(asset), atol=1e-9)
+    np.testing.assert_allclose(first["target"], framed["target"], atol=1e-9)
+    assert first["distance"] == pytest.approx(framed["distance"], rel=1e-9) and first["elevationDeg"] == pytest.approx(20)
     size = dynamic_asset.stat().st_size
     assert progress[-1] == {"loaded": size, "total": size}
     assert load["bytes"] == size and load["dynamic"] == ["spinner"] and 0 < load["firstFrameMs"] < 60_000
@@ -197,11 +208,12 @@ def test_publish_verb_checks_its_output_first_and_refuses_bad_input(dynamic_asse
     assert main(["publish", str(dynamic_asset), "-o", str(out), "--background", "#fff", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     config = json.loads(re.search(r'id="vitrina-config">(.*?)</script>', (out / "index.html").read_text()).group(1))
-    assert config["background"] == [1.0, 1.0, 1.0] and config["autorotate"] is False
+    assert config["background"] == [1.0, 1.0, 1.0] and config["autorotate"] is True and config["play"] is True
     assert summary["title"] == dynamic_asset.stem and "index.html" in summary["files"]
     (out / "index.html").write_text("stale")
-    assert main(["publish", str(dynamic_asset), "-o", str(out), "--overwrite"]) == 0  # its own site: replaced
-    assert "vitrina-config" in (out / "index.html").read_text()
+    assert main(["publish", str(dynamic_asset), "-o", str(out), "--overwrite", "--no-autorotate"]) == 0  # replaced
+    config = json.loads(re.search(r'id="vitrina-config">(.*?)</script>', (out / "index.html").read_text()).group(1))
+    assert config["autorotate"] is False
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")

@@ -4,6 +4,7 @@ object; WebXR through Meta's emulator (iwer, Quest 3); and the server's path and
 `vitrina view` itself; the server's Host check, ranges, timeouts and worker pool."""
 import base64
 import http.client
+import io
 import json
 import math
 import shutil
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from _asset_files import chunk_data, mutations, pack
 from vitrina.asset import Asset, Deformation, DynamicObject, StaticObject, asset_bytes, parse_asset, read_asset, \
@@ -37,6 +39,8 @@ from vitrina.viewer.server import page_cannot_draw
 NPM_DIR = Path(__file__).with_name("viewer")  # package.json + package-lock.json: iwer, for the tests only
 IWER = NPM_DIR / "node_modules" / "iwer" / "build" / "iwer.js"
 # iwer plays the headset: a Quest 3 with both eyes, installed before the page's own scripts run
+# the page turns the product and plays it from the start: tests that read one camera or one time ask it not to
+STILL = "autorotate=0&play=0"
 HEADSET = ("const device = new IWER.XRDevice(IWER.metaQuest3);"
            "device.installRuntime({forceInstall: true}); device.stereoEnabled = true; window.xrDevice = device;")
 
@@ -113,7 +117,7 @@ def test_page_renders_the_players_image(browser, lego_asset):
     player = PlayerScene.from_asset(asset)
     cams = orbit_cameras(asset.box, 4, 180, 216)  # the player's orbit cameras, at a quarter of 720x860
     with Served(lego_asset) as server:
-        page, errors = open_page(browser, server.url + "?scale=1")
+        page, errors = open_page(browser, server.url + "?scale=1&" + STILL)
         assert page.evaluate("() => window.vitrina.ready") is True
         for i in (0, 1):
             shot = page.evaluate("camera => window.vitrina.renderCamera(camera)", camera_json(cams, i))
@@ -154,7 +158,7 @@ def test_page_renders_view_dependent_color_as_the_player(browser, tmp_path):
     diffuse.has_view = False
     cams = orbit_cameras(asset.box, 3, 96, 80)
     with Served(path) as server:
-        page, errors = open_page(browser, server.url + "?scale=1")
+        page, errors = open_page(browser, server.url + "?scale=1&" + STILL)
         assert page.evaluate("() => window.vitrina.ready") is True
         for i in (0, 1):
             image = image_of(page.evaluate("camera => window.vitrina.renderCamera(camera)", camera_json(cams, i)))
@@ -170,7 +174,7 @@ def test_vr_session_renders_two_eyes_with_the_stereo_offset(browser, lego_asset,
     asset = read_asset(lego_asset)
     player = PlayerScene.from_asset(asset)
     with Served(lego_asset) as server:
-        page, errors = open_page(browser, server.url + "?scale=1", (320, 180), iwer_script + "\n" + HEADSET)
+        page, errors = open_page(browser, server.url + "?scale=1&" + STILL, (320, 180), iwer_script + "\n" + HEADSET)
         page.evaluate("() => window.vitrina.ready")
         page.click("#enter-vr")
         page.wait_for_function("() => window.vitrina.viewer.vr && window.vitrina.viewer.vr.session")
@@ -199,7 +203,7 @@ def test_vr_session_renders_two_eyes_with_the_stereo_offset(browser, lego_asset,
 
 def test_orbit_and_fly_controls(browser, lego_asset):
     with Served(lego_asset) as server:
-        page, errors = open_page(browser, server.url, (320, 240))
+        page, errors = open_page(browser, server.url + "?" + STILL, (320, 240))
         page.evaluate("() => window.vitrina.ready")
         state = "() => { const c = window.vitrina.viewer.controls; return [c.eye, c.target, c.forward()]; }"
         eye0, target, _ = page.evaluate(state)
@@ -242,7 +246,7 @@ def test_unknown_object_kinds_are_listed_not_drawn(browser, lego_asset, tmp_path
     shots = []
     for path in (lego_asset, asset):
         with Served(path) as server:
-            page, errors = open_page(browser, server.url + "?scale=1")
+            page, errors = open_page(browser, server.url + "?scale=1&" + STILL)
             page.evaluate("() => window.vitrina.ready")
             shots.append(page.evaluate("camera => window.vitrina.renderCamera(camera)", camera))
             skipped = page.inner_text("#hud-skipped")
@@ -339,7 +343,7 @@ def test_page_animates_dynamic_objects_as_the_player_does(browser, dynamic_asset
     times = (0.3, 1.1)  # clip times 0.15 and 0.55: between keyframes 0-1 and 2-3
     refs = {t: animated.render(cams, 0, seconds=t) for t in times}
     with Served(dynamic_asset) as server:
-        page, errors = open_page(browser, server.url + "?scale=1")
+        page, errors = open_page(browser, server.url + "?scale=1&" + STILL)
         assert page.evaluate("() => window.vitrina.ready") is True
         controls = page.evaluate("() => ['time', 'play'].map((id) => document.getElementById(id).disabled)")
         shots = {}
@@ -373,6 +377,119 @@ def test_page_animates_dynamic_objects_as_the_player_does(browser, dynamic_asset
     assert psnr(images[times[1]], refs[times[0]]["rgb"]) < 30.0
     assert psnr(images[times[0] + 2.0], images[times[0]]) >= 50.0  # the clip loops (measured: identical bytes)
 
+
+CUBE_CENTRE = np.array([0.35, -0.3, 0.25])
+
+
+def _cube(p):
+    """A cube 0.4 a side off the scene box's centre, two-toned by height (the product of a static asset)."""
+    d = 0.2 - np.abs(p - CUBE_CENTRE).max(-1)
+    return 40 * _ramp(d, 0.05), np.where((p[..., 2:] > CUBE_CENTRE[2]), [0.8, 0.3, 0.2], [0.2, 0.3, 0.7])
+
+
+@pytest.fixture(scope="module")
+def cube_asset(tmp_path_factory) -> Path:
+    """A static asset of one level (64^3) holding only the cube, in the box [-1, 1]^3."""
+    box = ((-1.0,) * 3, (1.0,) * 3)
+    path = tmp_path_factory.mktemp("cube") / "cube.vitrina"
+    write_asset(path, Asset(box, (1.0, 1.0, 1.0), StaticObject([analytic_level(_cube, box, 64, 0)], [])))
+    return path
+
+
+CAMERA_STATE = "() => ({...window.vitrina.viewer.cameraState(), box: window.vitrina.viewer.productBox})"
+TURN = "() => [window.vitrina.viewer.controls.azimuth, performance.now(), window.vitrina.viewer.cameraState()]"
+TURN_RAD_S = 2 * math.pi / 40  # main.js: a turn in 40 s
+
+
+def test_page_opens_framed_on_the_product(browser, cube_asset, dynamic_asset):
+    """The first view looks at the product's centre from 20 degrees up, the product spanning ~65 % of the
+    view's height, as vitrina.viewer.framing computes it: a static asset's content (a cube off the box's
+    centre), or a composition's moving object (not its stand)."""
+    from vitrina.cameras import focal_from_fov
+    from vitrina.viewer.framing import FOV_X_DEG, framed_orbit, product_box
+
+    size = (200, 150)
+    f = float(focal_from_fov(math.radians(FOV_X_DEG), size[0]))
+    states, frames = {}, {}
+    for name, path in (("cube", cube_asset), ("spinner", dynamic_asset)):
+        with Served(path) as server:
+            page, errors = open_page(browser, server.url + "?scale=1&ui=0&" + STILL, size)
+            page.evaluate("() => window.vitrina.ready")
+            states[name] = page.evaluate(CAMERA_STATE)
+            page.wait_for_function("() => window.vitrina.viewer.sharp")
+            frames[name] = np.asarray(Image.open(io.BytesIO(page.locator("#view").screenshot())))[..., :3] / 255
+            # STILL: neither the clock nor the turntable runs, frames later
+            states[name]["time"], states[name]["later"] = page.evaluate(
+                "() => [window.vitrina.viewer.time, window.vitrina.viewer.controls.azimuth]")
+            page.close()
+        assert errors == []
+        asset = read_asset(path)
+        python = framed_orbit(product_box(asset), f, *size)
+        np.testing.assert_allclose(states[name]["box"], product_box(asset), atol=1e-9)
+        np.testing.assert_allclose(states[name]["target"], python["target"], atol=1e-9)
+        assert states[name]["distance"] == pytest.approx(python["distance"], rel=1e-9)
+        assert states[name]["elevationDeg"] == pytest.approx(20.0) and states[name]["azimuthDeg"] == 0.0
+    # the cube: the look-at point is its centre (to half a voxel of 1/32), and it fills 55-75 % of the
+    # first frame's height, centred in it
+    cube = states["cube"]
+    assert np.linalg.norm(np.array(cube["target"]) - CUBE_CENTRE) < 0.02
+    mask = (np.abs(frames["cube"] - 1.0).sum(-1) > 0.1)
+    rows, cols = np.nonzero(mask)
+    assert 0.55 <= (rows.max() - rows.min() + 1) / size[1] <= 0.75
+    assert abs(0.5 * (rows.max() + rows.min()) / size[1] - 0.5) < 0.05
+    assert abs(0.5 * (cols.max() + cols.min()) / size[0] - 0.5) < 0.05
+    assert 0.1 < mask.mean() < 0.5
+    # the spinner (object space: the ball of radius 0.3 and its nose to x = 0.45, cut off above z = 0.22;
+    # placed at scale 0.75, 25 degrees about z, shifted by (0.05, -0.1, 0)): its centre, not the stand's
+    centre = 0.75 * _rot_z(math.radians(25)) @ np.array([0.075, 0.0, -0.04]) + [0.05, -0.1, 0.0]
+    assert np.linalg.norm(np.array(states["spinner"]["target"]) - centre) < 0.03
+    assert all(s["time"] == 0.0 and s["later"] == 0.0 for s in states.values())
+
+
+def test_page_turns_the_product_until_touched(browser, cube_asset):
+    """A turn in 40 s about the vertical through the product's centre, without input; a pointer press
+    stops it for good (?autorotate=0 never starts it: test_page_opens_framed_on_the_product)."""
+    with Served(cube_asset) as server:
+        page, errors = open_page(browser, server.url + "?play=0", (160, 120))
+        page.evaluate("() => window.vitrina.ready")
+        a0, t0, s0 = page.evaluate(TURN)
+        time.sleep(1.5)
+        a1, t1, s1 = page.evaluate(TURN)
+        page.mouse.click(80, 60)  # a press and a release, no move
+        a2, _, _ = page.evaluate(TURN)
+        time.sleep(1.0)
+        a3, _, s3 = page.evaluate(TURN)
+        page.close()
+    assert errors == []
+    turned, elapsed = a1 - a0, (t1 - t0) / 1000
+    # frames count at most 0.1 s each (a slow machine turns less), and the readings fall between frames:
+    # at most one frame's turn more than the time between them
+    assert 0.3 * TURN_RAD_S * elapsed < turned <= TURN_RAD_S * (elapsed + 0.1) + 1e-9, (turned, elapsed)
+    for s in (s1, s3):  # about the vertical through the framed centre: target, distance, height kept
+        np.testing.assert_allclose(s["target"], s0["target"], atol=1e-12)
+        assert s["distance"] == s0["distance"] and s["eye"][2] == pytest.approx(s0["eye"][2], abs=1e-12)
+    assert a3 == a2  # not a radian more after the press
+
+
+def test_page_plays_the_product_from_the_start(browser, dynamic_asset):
+    """Without a click the clock runs (the button offers to pause) as the view turns; a key press stops
+    the turning, not the clock."""
+    with Served(dynamic_asset) as server:
+        page, errors = open_page(browser, server.url + "?scale=0.25", (160, 120))
+        page.evaluate("() => window.vitrina.ready")
+        page.wait_for_function("() => window.vitrina.viewer.time > 0.4 && window.vitrina.viewer.controls.azimuth > 0")
+        t, slider, button, hud = page.evaluate(
+            "() => { const v = window.vitrina.viewer, $ = (id) => document.getElementById(id);"
+            " return [v.time, Number($('time').value), $('play').textContent, $('hud-time').textContent]; }")
+        page.keyboard.press("x")
+        a0, _, _ = page.evaluate(TURN)
+        time.sleep(0.5)
+        a1, _, _ = page.evaluate(TURN)
+        later = page.evaluate("() => window.vitrina.viewer.time")
+        page.close()
+    assert errors == []
+    assert button == "Pause" and hud.startswith(f"{t:.2f} s") and slider == pytest.approx(t % 2.0, abs=0.01)
+    assert a1 == a0 and later > t
 
 def test_a_bad_file_shows_a_message(browser, lego_asset, tmp_path):
     asset = tmp_path / "scene.vitrina"
@@ -615,7 +732,7 @@ def test_page_reader_agrees_with_the_servers_checks(browser, dynamic_asset):
         return problem
 
     with Served(dynamic_asset) as server:
-        page, errors = open_page(browser, server.url)
+        page, errors = open_page(browser, server.url + "?" + STILL)
         verdicts = page.evaluate("""async (files) => {
             const { parseAsset, AssetError, crc32 } = await import('./asset.js');
             const verdicts = files.map((b64) => {

@@ -294,15 +294,16 @@ def _lan_config(args, config):
 
 def _publish_parser(verbs) -> None:
     publish = verbs.choices["publish"]
-    publish.epilog = ("examples:\n  vitrina publish scene.vitrina -o site/ --title \"Steel watch\" --autorotate\n"
+    publish.epilog = ("examples:\n  vitrina publish scene.vitrina -o site/ --title \"Steel watch\"\n"
                       "  cd site && python3 -m http.server 8000 --bind 127.0.0.1   # try it, then upload site/ anywhere\n"
-                      "site/README.txt lists the page's URL options (?autorotate=1&ui=0&scale=0.5) and its events.")
+                      "site/README.txt lists the page's URL options (?autorotate=0&ui=0&scale=0.5) and its events.")
     publish.add_argument("asset", type=Path, help="a .vitrina asset")
     publish.add_argument("-o", "--out", type=Path, required=True, help="the folder to write (a static site)")
     publish.add_argument("--title", help="the page's title (default: the asset's file name)")
     publish.add_argument("--poster", action="store_true",
                          help="show the poster and load the 3D view only on a click (default: load at once)")
-    publish.add_argument("--autorotate", action="store_true", help="turn the product slowly until the visitor moves it")
+    publish.add_argument("--autorotate", action=argparse.BooleanOptionalAction, default=True,
+                         help="turn the product slowly until the visitor touches the page (default: on)")
     publish.add_argument("--background", metavar="COLOR", help="background as #rrggbb or r,g,b in [0, 1] "
                                                                 "(default: the asset's)")
     publish.add_argument("--overwrite", action="store_true", help="replace a site folder vitrina wrote")

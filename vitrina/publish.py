@@ -2,13 +2,13 @@
 
 The folder holds the viewer's own page (``vitrina/viewer/web/``: the page ``vitrina view`` serves, not a
 copy of it), the asset as ``asset.vitrina``, ``poster.png`` (the CPU player's render from the page's
-first camera), ``embed.html`` (the ``<iframe>`` to paste) and ``README.txt``. Every URL in it is
+first camera, framed on the product: ``vitrina.viewer.framing``), ``embed.html`` (the ``<iframe>`` to paste) and ``README.txt``. Every URL in it is
 relative, so it works at any sub-path; nothing is fetched from elsewhere. What differs from
 ``vitrina view`` is only the page's config block in ``index.html`` (see ``main.js``: pageOptions) and
 its title.
 
     from vitrina.publish import publish
-    publish("scene.vitrina", "site/", title="Watch", autorotate=True)
+    publish("scene.vitrina", "site/", title="Watch")
 """
 from __future__ import annotations
 
@@ -111,8 +111,12 @@ Hosting notes
 - Compression: .vitrina, .js and .glsl compress well with gzip or brotli; let the host do it.
 - In an <iframe>, allow="xr-spatial-tracking" lets the page enter VR.
 
-URL options (add to the page's URL, e.g. index.html?autorotate=1&ui=0&scale=0.5)
-  autorotate=1   turn slowly until the visitor moves the view (resumes 3 s after)
+The page opens framed on the product and, with autorotate=1 (the default), turns it slowly (a turn in
+40 s) until the visitor touches the page (a click, a drag, the wheel, a key, "Enter VR"); then it stays
+still. Moving parts play from the start, looping.
+
+URL options (add to the page's URL, e.g. index.html?autorotate=0&ui=0&scale=0.5)
+  autorotate=0   do not turn the product before the visitor touches it
   ui=0           no toolbar or HUD: only the product        hud=1   show the HUD (frame time, LOD)
   scale=0.5      render at a fixed share of the resolution (0.05 to 1; default: adapt to the frame rate)
   play=0         do not play the moving parts from the start (this page plays them: play=1)
@@ -138,12 +142,13 @@ In the embedding page:
 
 
 def poster_image(asset, background, size=POSTER_SIZE) -> np.ndarray:
-    """The CPU player's render from the page's first camera (orbit camera 0, the same pinhole and
-    distance as main.js starts from), moving parts at time 0: uint8 (H, W, 3)."""
-    from vitrina.player import PlayerScene, orbit_cameras
+    """The CPU player's render from the page's first camera (framed on the product as main.js frames
+    it, for a view of the poster's size), moving parts at time 0: uint8 (H, W, 3)."""
+    from vitrina.player import PlayerScene
     from vitrina.player.output import _to_uint8
+    from vitrina.viewer.framing import first_camera
 
-    cameras = orbit_cameras(asset.box, 1, *size)
+    cameras = first_camera(asset, *size)
     if asset.dynamic:
         from vitrina.player.dynamic import AnimatedScene
 
@@ -153,7 +158,7 @@ def poster_image(asset, background, size=POSTER_SIZE) -> np.ndarray:
     return _to_uint8(scene.render(cameras, 0, background=background)["rgb"])
 
 
-def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool = False, autorotate: bool = False,
+def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool = False, autorotate: bool = True,
             background: str | None = None, overwrite: bool = False, max_memory: int | None = None,
             log=print) -> dict:
     """Write the static site for ``asset_path`` into the folder ``out``; returns what was written."""
@@ -161,8 +166,8 @@ def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool 
 
     from vitrina.asset import read_asset
     from vitrina.memory import check_memory, default_limit
-    from vitrina.player import orbit_cameras
     from vitrina.player.output import render_peak_bytes
+    from vitrina.viewer.framing import first_camera
     from vitrina.viewer.server import page_cannot_draw
 
     asset_path, out = Path(asset_path), Path(out)
@@ -172,7 +177,7 @@ def publish(asset_path: Path, out: Path, title: str | None = None, poster: bool 
     problem = page_cannot_draw(asset)
     if problem:
         raise VitrinaError(f"{asset_path}: the viewer cannot draw this asset: {problem}")
-    check_memory(render_peak_bytes(asset, orbit_cameras(asset.box, 1, *POSTER_SIZE), False),
+    check_memory(render_peak_bytes(asset, first_camera(asset, *POSTER_SIZE), False),
                  max_memory or default_limit(), "rendering the poster", "publish a smaller asset")
     title = title if title is not None else asset_path.stem
     if not title.strip():

@@ -3,19 +3,19 @@
 //   fly:   drag to look, W/A/S/D to move, Q/E down/up, wheel to change speed.
 // Both produce an OpenGL camera-to-world matrix (vitrina.cameras.look_at's convention).
 
-import { add, cross, lookAlong, normalize, scale, sub } from './camera.js';
+import { add, cross, lookAlong, normalize, scale } from './camera.js';
 
 export class CameraControls {
-  // box: scene box [[min], [max]]; starts as vitrina's orbit camera 0 (elevation 30 degrees, looking
-  // at the box's centre from distance, scene units)
-  constructor(element, box, distance, onChange) {
+  // view: the first orbit {target, distance (scene units), azimuth, elevation (radians), radius (of the
+  // framed box: the fly speed is a radius a second)}, framing.js's framedOrbit
+  constructor(element, view, onChange) {
     this.onChange = onChange;
     this.mode = 'orbit';
-    this.target = scale(add(box[0], box[1]), 0.5);
-    this.radius = 0.5 * Math.hypot(...sub(box[1], box[0]));
-    this.distance = distance;
-    this.azimuth = 0;
-    this.elevation = (30 * Math.PI) / 180;
+    this.target = [...view.target];
+    this.radius = view.radius;
+    this.distance = view.distance;
+    this.azimuth = view.azimuth;
+    this.elevation = view.elevation;
     this.eye = this.orbitEye();
     this.keys = new Set();
     this.dragging = false;

@@ -1,7 +1,9 @@
 // The viewer page: load the asset (with progress), build the renderer, draw on demand on the desktop
 // (orbit / fly controls, dynamic resolution while moving, a full-resolution frame once still), or
-// per headset frame in VR. Assets with dynamic objects get a time slider and play / pause: the clock
-// (seconds) drives every object, each looping at its own loop_hz, as `vitrina render` animates them.
+// per headset frame in VR. The first view is framed on the product (framing.js) and turns slowly
+// about it until the user touches anything. Assets with dynamic objects play from the start, with a
+// time slider and play / pause: the clock (seconds) drives every object, each looping at its own
+// loop_hz, as `vitrina render` animates them.
 // `window.vitrina` exposes rendering of given cameras (at a given time) for tests and benchmarks.
 // The same page serves `vitrina view` and `vitrina publish`: options come from the page's config block
 // and the URL (pageOptions), and DOM events tell an embedding page what happens (emit).
@@ -9,16 +11,17 @@
 import { AssetError, parseAsset } from './asset.js';
 import { cameraFromJson, cameraToJson } from './camera.js';
 import { CameraControls } from './controls.js';
+import { framedOrbit, productBox } from './framing.js';
 import { Renderer } from './renderer.js';
 import { DynamicResolution } from './resolution.js';
 import { VRSession, vrSupported } from './xr.js';
 
 const DESKTOP_FRAME_MS = 1000 / 60;
 const FOV_X_DEG = 40; // horizontal field of view of vitrina's orbit cameras (vitrina render --orbit)
+const FIRST_SCALE = 0.5; // the resolution scale of the first frames, before any frame time is known
 const STILL_MS = 250; // after this long without a change, draw once at full resolution
 const STALL_MS = 30000; // an asset download that brings no byte for this long has broken off
-const AUTOROTATE_RAD_S = (15 * Math.PI) / 180; // a slow turntable
-const AUTOROTATE_RESUME_MS = 3000; // autorotation waits this long after the user's last move
+const AUTOROTATE_RAD_S = (2 * Math.PI) / 40; // a slow turntable: a turn in 40 s
 const CAMERA_EVENT_MS = 250; // vitrina-camera-change fires at most this often (and once when moves stop)
 
 const $ = (id) => document.getElementById(id);
@@ -35,10 +38,10 @@ export function parseColor(text) {
 }
 
 const DEFAULT_OPTIONS = {
-  autorotate: false, // turn the orbit slowly until the user moves it
+  autorotate: true, // turn the orbit slowly until the user touches the page (pointer, wheel, key, VR)
   ui: true, // the HUD and the toolbar
   hud: true, // the HUD alone (publish turns it off)
-  play: false, // dynamic objects play from the start
+  play: true, // dynamic objects play from the start, looping
   scale: null, // a fixed resolution scale in [0.05, 1], or null for dynamic resolution
   background: null, // [r, g, b] instead of the asset's background
   poster: false, // show the poster until a click, and only then download the asset
@@ -46,7 +49,7 @@ const DEFAULT_OPTIONS = {
 };
 
 // The defaults, then the page's config block (index.html's #vitrina-config), then the URL's query
-// (?autorotate=1&ui=0&scale=0.5&background=ffffff&play=1&hud=0&poster=1), each over the one before.
+// (?autorotate=0&ui=0&scale=0.5&background=ffffff&play=0&hud=0&poster=1), each over the one before.
 function pageOptions() {
   let config = {};
   try {
@@ -148,13 +151,21 @@ function shotToJson(shot) {
 class Viewer {
   constructor(gl, asset, renderer) {
     Object.assign(this, { gl, asset, renderer });
-    this.resolution = new DynamicResolution(DESKTOP_FRAME_MS, { fixed: fixedScale });
-    // start where vitrina's orbit cameras do: the box's bounding sphere fills the narrower view
+    // the first view fills the screen with the product: its first frames march a quarter of the pixels,
+    // and the scale grows from there as fast as frames stay on time
+    this.resolution = new DynamicResolution(DESKTOP_FRAME_MS, { fixed: fixedScale, start: FIRST_SCALE });
+    // start framed on the product (framing.js), as publish's poster does
     this.fitCanvas();
     const { fx, width, height } = orbitIntrinsics(canvas.width, canvas.height);
-    const radius = 0.5 * Math.hypot(...asset.box[1].map((v, i) => v - asset.box[0][i]));
-    const distance = radius / Math.sin(Math.atan((0.5 * Math.min(width, height)) / fx));
-    this.controls = new CameraControls(canvas, asset.box, distance, () => { this.invalidate(); this.cameraMoved(); });
+    this.productBox = productBox(asset);
+    this.controls = new CameraControls(canvas, framedOrbit(this.productBox, fx, width, height),
+                                       () => { this.invalidate(); this.cameraMoved(); });
+    // the turntable runs until the user touches anything; it does not come back
+    this.autorotate = options.autorotate;
+    const touched = () => { this.autorotate = false; };
+    for (const type of ['pointerdown', 'wheel', 'keydown', 'touchstart']) {
+      window.addEventListener(type, touched, { capture: true, passive: true });
+    }
     this.cameraEventAt = -Infinity;
     this.cameraEventTimer = null;
     this.firstFrame = true;
@@ -215,7 +226,7 @@ class Viewer {
     this.controls.step(dt);
     if (this.playing) this.setTime(this.time + dt);
     const c = this.controls;
-    if (options.autorotate && c.mode === 'orbit' && !c.dragging && now - c.lastInput > AUTOROTATE_RESUME_MS) {
+    if (this.autorotate && c.mode === 'orbit') {
       c.spin(AUTOROTATE_RAD_S * dt);
       this.invalidate();
     }
@@ -273,6 +284,7 @@ class Viewer {
   }
 
   async enterVR() {
+    this.autorotate = false;
     this.vr = new VRSession(this.gl, this.renderer, this.asset.box, fixedScale,
                             (s) => this.hud(s.frameMs, s.scale, s.march, s.frame % 90 === 0),
                             (dt) => { if (this.playing) this.setTime(this.time + dt); });

@@ -6,12 +6,13 @@
 // time grows the scale by a small step: the scale settles just below where frames start to drop.
 
 export class DynamicResolution {
-  constructor(targetMs, { min = 0.2, max = 1, fixed = null } = {}) {
+  // start: the first frame's scale (before any frame time is known), max unless given
+  constructor(targetMs, { min = 0.2, max = 1, fixed = null, start = max } = {}) {
     this.targetMs = targetMs;
     this.min = min;
     this.max = max;
     this.fixed = fixed; // a number: no scaling, always this scale
-    this.scale = fixed ?? max;
+    this.scale = fixed ?? Math.min(Math.max(start, min), max);
     this.frameMs = 0; // smoothed frame time
   }
 
