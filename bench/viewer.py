@@ -169,7 +169,7 @@ def main() -> None:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 64, "height": 64})  # the on-screen view stays tiny
-            page.goto(server.url + "?scale=0.05")
+            page.goto(server.url + "?scale=0.05&autorotate=0&play=0")  # no frames beside the timed ones
             page.evaluate("() => window.vitrina.ready")
             renderer = page.evaluate("() => document.getElementById('hud-levels').textContent")
             for i in range(args.views):
