@@ -283,12 +283,82 @@ def test_clip_without_product_is_the_same_room(clips):
     assert np.array_equal(empty.masks[away], clip.masks[away])
 
 
+# ---- the studio set -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def studio():
+    return render_static(_cfg("watch", set="studio", n_views=6, n_test=2, elevation_deg=40.0))
+
+
+def test_studio_set_renders_exact_depth_and_labels(studio):
+    assert studio.images.shape == (8, H, W, 3) and studio.masks.shape == studio.depths.shape == (8, H, W)
+    assert np.isfinite(studio.depths).all() and studio.depths.min() > 0.3  # the studio is closed too
+    for i in range(len(studio)):
+        assert all((studio.masks[i] == label).mean() > 0.02 for label in (BACKGROUND, STAND, PRODUCT))
+    # the studio's room: walls just outside the camera ring, not the large room's
+    room, = [p for p in studio.metadata["primitives"] if p["kind"] == "room"]
+    assert room["material"] == "studio" and studio.metadata["config"]["set"] == "studio"
+    walls = np.array(room["size"][:2])
+    assert np.all(walls > np.linalg.norm(studio.cameras.centers[:, :2], axis=1).max() + 0.2) and walls.max() < 3.2
+    prims = _primitives(studio)
+    for i in range(len(studio)):
+        x = _backproject(studio, i)
+        dist = np.abs(np.stack([_sdf(p, x) for p in prims]))
+        own = np.array([[p[1] == lab for p in prims] for lab in (0, 1, 2)])[studio.masks[i].reshape(-1)]
+        assert np.where(own.T, dist, np.inf).min(axis=0).max() <= 1e-4
+    # the background is plain away from the floor's mat around the stand: nothing textured for the
+    # environment map to smear
+    gray = studio.images.mean(-1)
+    grad = np.hypot(*np.gradient(gray, axis=(1, 2)))
+    points = np.stack([_backproject(studio, i).reshape(H, W, 3) for i in range(len(studio))])
+    far = _eroded((studio.masks == BACKGROUND) & (np.hypot(points[..., 0], points[..., 1]) > 1.9), 1)
+    near = (studio.masks == BACKGROUND) & ~far & (points[..., 2] < -1.45)
+    assert far.mean() > 0.2 and grad[far].mean() < 0.2 * grad[near].mean()
+
+
+def test_studio_clip_turns_the_product_in_the_same_set():
+    cfg = _cfg("watch", set="studio", shadows=False)
+    clip = render_dynamic(cfg, n_frames=4)
+    assert clip.images.shape == (4, H, W, 3) and np.isfinite(clip.depths).all() and clip.depths.min() > 0.3
+    assert all((m == PRODUCT).mean() > 0.02 and (m == STAND).any() for m in clip.masks)
+    assert [p["material"] for p in clip.metadata["primitives"]][0] == "studio"
+    for i in range(len(clip)):
+        prims = _primitives(clip, i)
+        dist = np.abs(np.stack([_sdf(p, _backproject(clip, i)) for p in prims]))
+        own = np.array([[p[1] == lab for p in prims] for lab in (0, 1, 2)])[clip.masks[i].reshape(-1)]
+        assert np.where(own.T, dist, np.inf).min(axis=0).max() <= 1e-4
+
+
+def test_studio_capture_registers_in_sfm(tmp_path):
+    """The demo's capture (one ring of 20 at 40 degrees): the floor's mat and the stand carry SfM."""
+    pytest.importorskip("pycolmap")
+    from PIL import Image
+
+    from vitrina.capture import process
+    from vitrina.pipeline import DemoConfig
+    from vitrina.sfm import pose_errors
+
+    cfg = dataclasses.replace(DemoConfig().synth, n_points=10)
+    scene = render_static(cfg)
+    (tmp_path / "photos").mkdir()
+    for i, image in enumerate(scene.images):
+        Image.fromarray(np.round(image * 255).astype(np.uint8)).save(tmp_path / "photos" / f"photo_{i:02d}.png")
+    report = process(tmp_path / "photos", tmp_path / "scene", log=lambda *_: None)
+    assert report["counts"]["registered"] == len(scene)
+    from vitrina.datasets import load
+
+    placed = load(tmp_path / "scene")
+    order = [int(name.split("_")[1]) for name in placed.frame_names()]
+    assert pose_errors(placed.cameras.c2w, scene.cameras.c2w[order]).summary()["rotation_median_deg"] < 0.5
+
+
 # ---- config and speed ----------------------------------------------------------------------------
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="unknown product"):
         SynthConfig(product="car")
     with pytest.raises(ValueError, match="unknown pattern"):
         SynthConfig(pattern="spiral")
+    with pytest.raises(ValueError, match="unknown set"):
+        SynthConfig(set="beach")
 
 
 def test_twenty_small_views_render_fast():

@@ -2,7 +2,9 @@
 
 World frame: z up, scene units. The product stands centred at the origin inside [-0.5, 0.5]^3 on a
 square plinth (the stand, label STAND) whose top is the plane z = STAND_TOP; the plinth stands on the
-floor of a closed box room (label BACKGROUND). Every surface belongs to one primitive, described in its
+floor of a closed box room (label BACKGROUND): the large textured room of the "room" set, or the
+"studio" set's plain room just outside the camera ring (a seamless sweep, its floor textured only near
+the stand). Every surface belongs to one primitive, described in its
 own local frame ``local = (world - center) @ rotation`` (``rotation`` columns are the local axes):
 
 - ``"box"``: the solid ``|local_k| <= size_k`` (``size`` = half extents, (3,)), seen from outside;
@@ -26,6 +28,9 @@ STAND_HALF = 0.45  # half width of the square plinth
 FLOOR = -1.5
 ROOM_CENTER = (0.0, 0.0, 0.5)
 ROOM_HALF = (3.6, 3.2, 2.0)  # walls at x = +-3.6, y = +-3.2; floor z = -1.5, ceiling z = 2.5
+SETS = ("room", "studio")
+STUDIO_CENTER = (0.0, 0.0, 0.9)
+STUDIO_HALF = (2.9, 2.9, 2.4)  # walls at +-2.9, just beyond the camera ring and the light; ceiling z = 3.3
 
 
 @dataclass
@@ -106,11 +111,16 @@ def product_primitives(product: str, yaw: float = 0.0) -> list[Primitive]:
     return [p.rotated_z(yaw) for p in parts] if yaw else parts
 
 
-def scene_primitives(product: str, yaw: float = 0.0, with_product: bool = True) -> list[Primitive]:
-    """All primitives of a scene: ``[room, stand, *product]`` (the product turned by ``yaw`` radians)."""
+def scene_primitives(product: str, yaw: float = 0.0, with_product: bool = True,
+                     set: str = "room") -> list[Primitive]:
+    """All primitives of a scene: ``[room, stand, *product]`` (the product turned by ``yaw`` radians)
+    in the room of ``set`` (one of :data:`SETS`)."""
     if product not in PRODUCTS:
         raise ValueError(f"unknown product '{product}'; choose one of: {', '.join(PRODUCTS)}")
-    room = Primitive("room", BACKGROUND, "room", ROOM_CENTER, _EYE, ROOM_HALF)
+    if set not in SETS:
+        raise ValueError(f"unknown set '{set}'; choose one of: {', '.join(SETS)}")
+    room = (Primitive("room", BACKGROUND, "room", ROOM_CENTER, _EYE, ROOM_HALF) if set == "room" else
+            Primitive("room", BACKGROUND, "studio", STUDIO_CENTER, _EYE, STUDIO_HALF))
     stand_half_h = 0.5 * (STAND_TOP - FLOOR)
     stand = Primitive("box", STAND, "stone", (0, 0, FLOOR + stand_half_h), _EYE,
                       (STAND_HALF, STAND_HALF, stand_half_h))

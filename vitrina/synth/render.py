@@ -8,7 +8,7 @@ import numpy as np
 
 from vitrina.cameras import Cameras, focal_from_fov, look_at
 from vitrina.datasets.scene import BACKGROUND, PRODUCT, Scene
-from vitrina.synth.geometry import (PRODUCTS, Primitive, dot3, local_normals, mul3, scene_primitives,
+from vitrina.synth.geometry import (PRODUCTS, SETS, Primitive, dot3, local_normals, mul3, scene_primitives,
                                     stand_markers, trace)
 from vitrina.synth.texture import MATERIALS, noise_for_seed
 
@@ -16,6 +16,27 @@ SCENE_BOX = np.array([[-0.6, -0.6, -0.6], [0.6, 0.6, 0.6]])  # the product regio
 LIGHT_POSITION = np.array([1.8, -2.0, 1.1])  # the point light, world
 AMBIENT = 0.35  # so that nothing is black
 DIFFUSE = 0.8
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """A set's light: ambient plus a point light at ``position`` (diffuse weight ``diffuse``); with a
+    ``cone`` (inner, outer half-angle, degrees) it is a spot aimed at the product centre, fading
+    smoothly between the two angles; highlights are scaled by ``highlight`` and their shininess by
+    ``spread`` (< 1: broader, as from a softbox)."""
+
+    position: tuple
+    ambient: float
+    diffuse: float
+    cone: tuple | None = None
+    highlight: float = 1.0
+    spread: float = 1.0
+
+
+LIGHTING = {"room": Lighting(tuple(LIGHT_POSITION.tolist()), AMBIENT, DIFFUSE),
+            # a gridded softbox above the product and even fill: its pool of light ends on the floor
+            # around the stand, the floor beyond and the walls stay plain
+            "studio": Lighting((0.45, -0.75, 3.1), 0.6, 0.55, cone=(9.0, 18.0), highlight=0.6, spread=0.5)}
 PATTERNS = ("ring", "hemisphere")
 HEMISPHERE_ELEVATIONS_DEG = (5.0, 60.0)
 FIRST_AZIMUTH_DEG = -90.0  # view 0 looks at the watch dial (from -y)
@@ -42,9 +63,12 @@ class SynthConfig:
     texture detail still fades with distance, as a camera's pixels average it).
     ``n_points``: how many exact surface points (with colors) to sample as the sparse cloud.
     ``seed``: camera jitter and textures.
+    ``set``: "room" (a large textured room) or "studio" (a plain light room close around, its floor
+    textured only near the stand, lit evenly by a softbox; see :data:`LIGHTING`).
     """
 
     product: str = "watch"
+    set: str = "room"
     width: int = 400
     height: int = 300
     n_views: int = 20
@@ -68,6 +92,8 @@ class SynthConfig:
     def __post_init__(self):
         if self.product not in PRODUCTS:
             raise ValueError(f"unknown product '{self.product}'; choose one of: {', '.join(PRODUCTS)}")
+        if self.set not in SETS:
+            raise ValueError(f"unknown set '{self.set}'; choose one of: {', '.join(SETS)}")
         if self.pattern not in PATTERNS:
             raise ValueError(f"unknown pattern '{self.pattern}'; choose one of: {', '.join(PATTERNS)}")
         if self.width < 1 or self.height < 1 or self.n_views < 1 or self.antialias < 1:
@@ -168,7 +194,8 @@ def _shade(prims: list[Primitive], cfg: SynthConfig, intensity: float, origins, 
         albedo[sel] = mat.albedo(noise, local.astype(np.float32), part[sel], fp)
         normal[sel] = n_world
         specular[sel], shininess[sel] = mat.specular, mat.shininess
-    to_light = LIGHT_POSITION - points
+    light = LIGHTING[cfg.set]
+    to_light = np.asarray(light.position) - points
     light_dir = to_light / np.sqrt(dot3(to_light, to_light))[:, None]
     n_dot_l = dot3(normal, light_dir)
     lit = n_dot_l > 0
@@ -180,9 +207,15 @@ def _shade(prims: list[Primitive], cfg: SynthConfig, intensity: float, origins, 
         lit[idx] = t_block >= 1.0
     half = light_dir + view
     half /= np.sqrt(dot3(half, half))[:, None]
-    highlight = cfg.specular * specular * np.clip(dot3(normal, half), 0, None) ** shininess
+    highlight = (cfg.specular * light.highlight) * specular * np.clip(dot3(normal, half), 0, None) ** (
+        light.spread * shininess)
+    if light.cone is not None:
+        axis = -np.asarray(light.position) / np.linalg.norm(light.position)
+        inner, outer = np.cos(np.radians(light.cone))
+        w = np.clip((dot3(-light_dir, np.broadcast_to(axis, light_dir.shape)) - outer) / (inner - outer), 0.0, 1.0)
+        intensity = intensity * w * w * (3.0 - 2.0 * w)
     direct = intensity * lit * np.clip(n_dot_l, 0, None)
-    linear = albedo * (AMBIENT + DIFFUSE * direct)[:, None] + (intensity * lit * highlight)[:, None]
+    linear = albedo * (light.ambient + light.diffuse * direct)[:, None] + (intensity * lit * highlight)[:, None]
     return np.clip(linear, 0.0, 1.0) ** (1 / 2.2), lit
 
 
@@ -229,7 +262,7 @@ def render_views(cfg: SynthConfig, cameras: Cameras, time=0.0, with_product: boo
     times = np.broadcast_to(np.asarray(time, dtype=np.float64), (n,))
     frames = []
     for i in range(n):
-        prims = scene_primitives(cfg.product, float(product_yaw(cfg, times[i])), with_product)
+        prims = scene_primitives(cfg.product, float(product_yaw(cfg, times[i])), with_product, cfg.set)
         frames.append(_render_camera(prims, cfg, float(light_intensity(cfg, times[i])), cameras, i))
     images, depths, masks = (np.stack(x) for x in zip(*frames))
     return Renders(images, depths, masks)
@@ -258,8 +291,8 @@ def _sample_points(cfg, cameras: Cameras, renders: Renders, exclude_product: boo
 
 def _metadata(cfg: SynthConfig, kind: str, with_product: bool, times: np.ndarray) -> dict:
     return {"generator": "vitrina.synth", "kind": kind, "config": asdict(cfg), "with_product": with_product,
-            "primitives": [p.as_dict() for p in scene_primitives(cfg.product, 0.0, with_product)],
-            "product_yaw": product_yaw(cfg, times).tolist(), "light_position": LIGHT_POSITION.tolist(),
+            "primitives": [p.as_dict() for p in scene_primitives(cfg.product, 0.0, with_product, cfg.set)],
+            "product_yaw": product_yaw(cfg, times).tolist(), "light_position": list(LIGHTING[cfg.set].position),
             "light_intensity": light_intensity(cfg, times).tolist(), "markers": stand_markers().tolist(),
             "duration_s": cfg.duration_s, "rotation_hz": cfg.rotation_hz, "pulse_hz": cfg.pulse_hz}
 

@@ -173,6 +173,26 @@ def _room(tx: Noise, p, part, fp):
     return col
 
 
+_STUDIO = _rgb("#e2dfda", "#c8c0b2", "#6e6558", "#2e2a26", "#f4efe6")  # the paper sweep; the floor mat's tones and chips
+STUDIO_MAT = (1.1, 1.6)  # the floor's texture is full within this radius of the stand's axis, plain beyond
+
+
+def _studio(tx: Noise, p, part, fp):
+    col = np.broadcast_to(_STUDIO[0], (len(p), 3)).copy()
+    floor = part == 5
+    if floor.any():  # a mottled mat around the stand for SfM, faded to the plain paper inside the field's box
+        q, f = p[floor], fp[floor]
+        inner, outer = STUDIO_MAT
+        t = np.clip((outer - np.hypot(q[:, 0], q[:, 1])) / (outer - inner), 0.0, 1.0)
+        # no detail finer than about 0.05 units: SIFT finds it at photo scale and the field can hold it
+        mat = _mix(_STUDIO[1], _STUDIO[2], _contrast(tx.fbm(q, 3.0, 3, f, field=13), 2.0))
+        for k, freq in enumerate((7.0, 12.0)):  # terrazzo chips, dark and light, at two sizes
+            chips = np.clip((tx.fbm(q, freq, 2, f, field=14 + k) - 0.6) * 8.0, 0.0, 1.0)
+            mat = _mix(mat, _STUDIO[3 + k], chips)
+        col[floor] = _mix(col[floor], mat, t * t * (3.0 - 2.0 * t))
+    return col
+
+
 def _stone(tx: Noise, p, part, fp):
     pal = _rgb("#3b3f46", "#7c838c", "#d8d4c8")
     col = _mix(pal[0], pal[1], _contrast(tx.fbm(p, 3.0, 7, fp, field=3), 2.5))
@@ -292,6 +312,7 @@ class Material:
 
 MATERIALS = {
     "room": Material(_room),
+    "studio": Material(_studio),
     "stone": Material(_stone),
     "watch_case": Material(_watch_case, 0.8, 40.0),
     "bezel": Material(_bezel, 0.7, 50.0),
