@@ -173,7 +173,8 @@ def _room(tx: Noise, p, part, fp):
     return col
 
 
-_STUDIO = _rgb("#e2dfda", "#c8c0b2", "#6e6558", "#2e2a26", "#f4efe6")  # the paper sweep; the floor mat's tones and chips
+# the paper sweep; the floor mat's two tones and its dark and light chips
+_STUDIO = _rgb("#e2dfda", "#c8c0b2", "#6e6558", "#2e2a26", "#f4efe6")
 STUDIO_MAT = (1.1, 1.6)  # the floor's texture is full within this radius of the stand's axis, plain beyond
 
 
