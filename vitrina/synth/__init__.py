@@ -3,8 +3,9 @@
 A product ("watch", "bottle" or "box", with fine procedural texture and a specular highlight) on a
 stand in a textured room or a plain studio (``SynthConfig.set``), ray traced analytically in NumPy
 (float64 geometry): exact cameras, z-depth and 3-class label maps (0 background, 1 stand, 2 product).
-Static captures are a ring or hemisphere of handheld phone photos; dynamic clips turn the product about its vertical axis and pulse the
-light, one camera per frame (D-NeRF style), optionally without the product for composition.
+Static captures are a ring or hemisphere of handheld phone photos; dynamic clips turn the product
+about its vertical axis and pulse the light, one camera per frame (D-NeRF style), optionally without
+the product for composition.
 
     from vitrina.synth import SynthConfig, render_static, render_dynamic
     scene = render_static(SynthConfig(product="bottle", n_views=20))
