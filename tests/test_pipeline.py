@@ -1,6 +1,7 @@
 """The whole chain: ``vitrina demo --no-view`` at test size (synthetic photos -> SfM -> train -> bake
 -> presets -> report), its resumability, the report's numbers, exports of its asset, and one-line
 errors from a failing stage."""
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -14,9 +15,11 @@ from PIL import Image
 from vitrina.asset import read_asset
 from vitrina.cli import main
 from vitrina.datasets import load
+from vitrina.datasets.scene import PRODUCT
 from vitrina.evaluate import psnr
 from vitrina.export import Z_UP_TO_Y_UP
 from vitrina.pipeline import STATE, tiny_demo_config
+from vitrina.report import product_psnr
 from vitrina.checkpoint import load_field
 from vitrina.train.trainer import Trainer
 
@@ -91,6 +94,40 @@ def test_demo_report_numbers(demo_out):
     photos = len(report["capture"]["images"])
     assert f"<details><summary>every photo ({photos})</summary><table>" in html
     assert html.count("<tr>", html.index("<details>"), html.index("</details>")) == photos + 1
+
+
+def test_report_psnr_inside_the_product_mask(demo_out):
+    """Held-out PSNR inside the product's label (the scene's masks), per photo and the mean, field and asset."""
+    report = json.loads((demo_out / "report.json").read_text())
+    scene = load(demo_out / "scene")
+    names = scene.frame_names()
+    holdout = json.loads((demo_out / "run" / "config.json").read_text())["holdout_frames"]
+    field, asset = report["held_out"]["field"], report["held_out"]["asset"]
+    assert [r["frame"] for r in field["per_frame"]] == [names[i] for i in holdout]
+    for r in field["per_frame"]:
+        i = names.index(r["frame"])
+        product = scene.load_mask(i) == PRODUCT
+        assert 0 < product.mean() < 0.5
+        render = np.asarray(Image.open(demo_out / "run" / "renders" / f"{r['frame']}.png"), np.float32) / 255
+        assert r["psnr_product"] == pytest.approx(psnr(render, scene.load_image(i), product), abs=1e-3)
+    assert field["psnr_product"] == pytest.approx(np.mean([r["psnr_product"] for r in field["per_frame"]]), abs=1e-3)
+    for f in asset["frames"]:  # from the strip's truth and render panels (8-bit), inside the same mask
+        strip = np.asarray(Image.open(demo_out / f["image"]), np.float32) / 255
+        w = strip.shape[1] // 3
+        product = scene.load_mask(names.index(f["frame"])) == PRODUCT
+        assert f["psnr_product"] == pytest.approx(psnr(strip[:, w:2 * w], strip[:, :w], product), abs=0.3)
+        assert f["psnr_product"] != f["psnr"]
+    assert asset["psnr_product"] == pytest.approx(np.mean([f["psnr_product"] for f in asset["frames"]]), abs=1e-3)
+    # the numbers table: a row per held-out photo and the means, whole frame and inside the mask
+    html = (demo_out / "report.html").read_text()
+    table = html[html.index("<h2>Numbers</h2>"):html.index("<h2>Capture</h2>")]
+    assert "field PSNR in the product&#x27;s mask, dB" in table and "asset PSNR in the product&#x27;s mask, dB" in table
+    assert all(f"<td>{r['frame']}</td><td>{r['psnr']:.2f}</td><td>{r['psnr_product']:.2f}</td>" in table
+               for r in field["per_frame"])
+    assert f"<td>{field['psnr_product']:.2f}</td>" in table and f"<td>{asset['psnr_product']:.2f}</td>" in table
+    # no labels, or no product in the frame: no in-mask number
+    unlabeled = dataclasses.replace(scene, masks=None, mask_paths=None)
+    assert product_psnr(scene.load_image(0), scene.load_image(0), unlabeled, 0) is None
 
 
 def test_rerun_skips_finished_stages_and_redoes_a_missing_one(demo_out, capsys):

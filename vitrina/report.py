@@ -2,7 +2,8 @@
 
 It gathers what the chain wrote (``scene/capture_report.json``, ``run/metrics.jsonl``,
 ``run/renders/``, the baked assets) and measures what only the asset can tell: the player's render
-of each held-out view (ground truth | render | error), its frame times, and a turntable video.
+of each held-out view (ground truth | render | error), its frame times, and a turntable video. PSNR
+is given over the whole frame and inside the product's mask (the scene's label maps), field and asset.
 Plots are drawn with PIL (matplotlib is not a dependency: it would be the heaviest one for two
 line charts).
 """
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from vitrina.datasets.scene import PRODUCT
 from vitrina.errors import VitrinaError
 from vitrina.evaluate.metrics import psnr, ssim
 
@@ -101,6 +103,36 @@ def error_image(render: np.ndarray, truth: np.ndarray, gain: float) -> np.ndarra
     return np.stack([np.clip(2 * err, 0, 1), np.clip(2 * err - 0.5, 0, 1) * 0.9 + err * 0.1, err * 0.15], -1)
 
 
+def product_psnr(render: np.ndarray, truth: np.ndarray, scene, i: int) -> float | None:
+    """PSNR inside the product's pixels of frame ``i`` (the scene's label maps, label PRODUCT); None
+    when the scene has no labels or the frame shows no product."""
+    labels = scene.load_mask(i) if scene.has_masks else None
+    if labels is None or labels.shape != truth.shape[:2] or not (labels == PRODUCT).any():
+        return None
+    return round(psnr(render, truth, labels == PRODUCT), 3)
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return round(float(np.mean(values)), 3) if values else None
+
+
+def field_held_out(run_dir: Path, scene, metrics: dict) -> dict:
+    """The field's held-out numbers from ``run/renders`` (what training rendered and scored there), with
+    PSNR inside the product's mask per frame (from the rendered PNGs) and its mean."""
+    index = {name: k for k, name in enumerate(scene.frame_names())}
+    rows = []
+    for stem, m in metrics["frames"].items():
+        path = Path(run_dir) / "renders" / f"{stem}.png"
+        inside = None
+        if stem in index and path.exists():
+            render = np.asarray(Image.open(path).convert("RGB"), np.float32) / 255
+            inside = product_psnr(render, scene.load_image(index[stem]), scene, index[stem])
+        rows.append({"frame": stem, "psnr": m["psnr"], "ssim": m["ssim"], "psnr_product": inside})
+    return {"psnr": metrics["psnr"], "ssim": metrics["ssim"], "lpips": metrics["lpips"], "frames": len(rows),
+            "psnr_product": _mean(r["psnr_product"] for r in rows), "per_frame": rows}
+
+
 def environment(run_dir: Path):
     """The run's learned environment map as ``dirs (N, 3) -> rgb (N, 3)`` (NumPy), or None when it has
     a constant background."""
@@ -119,8 +151,8 @@ def environment(run_dir: Path):
 
 
 def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConfig, background=None) -> dict:
-    """The player's render of each held-out frame beside its photo and the error: PSNR / SSIM of the
-    asset and the player's frame times at the capture's resolution.
+    """The player's render of each held-out frame beside its photo and the error: PSNR (whole frame and
+    inside the product's mask) / SSIM of the asset and the player's frame times at the capture's resolution.
 
     The asset stores no environment map (the viewer draws a constant color around it), so with
     ``background`` (the run's environment map, see :func:`environment`) the asset is rendered on
@@ -148,12 +180,14 @@ def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConf
         strip = np.concatenate([truth, render, error_image(render, truth, config.error_gain)], 1)
         _png(out_dir / f"heldout_{stem}.png", strip)
         rows.append({"frame": stem, "image": f"{REPORT_DIR}/heldout_{stem}.png",
-                     "psnr": round(psnr(render, truth), 3), "ssim": round(ssim(render, truth), 4),
+                     "psnr": round(psnr(render, truth), 3), "psnr_product": product_psnr(render, truth, scene, i),
+                     "ssim": round(ssim(render, truth), 4),
                      "ms": round(out["seconds"] * 1000, 1), "samples_per_ray": round(float(out["samples"].mean()), 2),
                      "size": [int(scene.cameras.width[i]), int(scene.cameras.height[i])]})
     if not rows:
         return {"frames": []}
     return {"frames": rows, "psnr": round(float(np.mean([r["psnr"] for r in rows])), 3),
+            "psnr_product": _mean(r["psnr_product"] for r in rows),
             "ssim": round(float(np.mean([r["ssim"] for r in rows])), 4),
             "ms_mean": round(float(np.mean([r["ms"] for r in rows])), 1),
             "background": "the run's environment map, composited behind the asset" if background is not None
@@ -207,9 +241,7 @@ def build_report(out: Path, scene_dir: Path, run_dir: Path, asset: Path, preset_
             "train_frames": len(run_config["train_frames"]), "holdout_frames": len(holdout),
             "summary": summary},
         "held_out": {
-            "field": None if field_metrics is None else {"psnr": field_metrics["psnr"], "ssim": field_metrics["ssim"],
-                                                         "lpips": field_metrics["lpips"],
-                                                         "frames": len(field_metrics["frames"])},
+            "field": None if field_metrics is None else field_held_out(run_dir, scene, field_metrics),
             "asset": held_out_views(asset, scene, holdout, pictures, config, environment(run_dir))},
         "assets": {name: {"path": str(path), "bytes": Path(path).stat().st_size} for name, path in preset_assets.items()},
         "bake": {k: v for k, v in (bake or {}).items() if k in ("error_control", "pruning", "seconds")},
@@ -251,18 +283,27 @@ def render_html(report: dict) -> str:
         parts.append(f"<p>Photos the training never saw: ground truth | asset render | error "
                      f"(x {report['config']['error_gain']:g}); the renders use {html.escape(a['background'])}.</p>")
         for f in a["frames"]:
-            parts.append(f"<p>{html.escape(f['frame'])}: PSNR {f['psnr']:.2f} dB, SSIM {f['ssim']:.3f}"
+            inside = "" if f.get("psnr_product") is None else \
+                f" ({f['psnr_product']:.2f} dB inside the product's mask)"
+            parts.append(f"<p>{html.escape(f['frame'])}: PSNR {f['psnr']:.2f} dB{inside}, SSIM {f['ssim']:.3f}"
                          f"<br><img src='{f['image']}'></p>")
     if tt:
         parts.append(f"<h2>Turntable</h2><video src='{tt['video']}' controls loop autoplay muted></video>")
     parts.append("<h2>Numbers</h2>")
-    rows = []
-    if held["field"]:
-        rows.append(["trained field", _fmt(held["field"]["psnr"]), _fmt(held["field"]["ssim"], 4),
-                     held["field"]["frames"], held["field"]["lpips"]])
-    if a["frames"]:
-        rows.append(["baked asset (player)", _fmt(a["psnr"]), _fmt(a["ssim"], 4), len(a["frames"]), "-"])
-    parts.append(_table(rows, ["held-out views", "PSNR, dB", "SSIM", "views", "LPIPS"]))
+    # one row per held-out photo, then the means: whole frame and inside the product's mask
+    fld = held["field"] or {}
+    by_frame = {r["frame"]: {"field": r} for r in fld.get("per_frame", [])}
+    for f in a["frames"]:
+        by_frame.setdefault(f["frame"], {})["asset"] = f
+    cells = lambda r: [_fmt(r.get("psnr")), _fmt(r.get("psnr_product")), _fmt(r.get("ssim"), 4)]  # noqa: E731
+    rows = [[name, *cells(v.get("field", {})), *cells(v.get("asset", {}))] for name, v in by_frame.items()]
+    rows.append([f"mean ({fld.get('frames', 0)} field / {len(a['frames'])} asset views)", *cells(fld),
+                 *cells(a if a["frames"] else {})])
+    parts.append(_table(rows, ["held-out photo", "field PSNR, dB", "field PSNR in the product's mask, dB",
+                               "field SSIM", "asset (player) PSNR, dB", "asset PSNR in the product's mask, dB",
+                               "asset SSIM"]))
+    if fld:
+        parts.append(f"<p>LPIPS of the field: {html.escape(str(fld['lpips']))}.</p>")
     summary = [f"{tr['train_frames']} training views, {tr['holdout_frames']} held out; "
                f"{tr['summary']['steps']} steps in {_fmt(float(tr['summary']['seconds']), 0)} s of training"]
     if report["assets"]:
