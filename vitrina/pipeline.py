@@ -61,9 +61,14 @@ class DemoConfig:
     """The built-in demo: a synthetic capture of ``synth.product`` rendered as photos, run through the
     chain; plus the product's dynamic clip (``clip_frames``) when the dynamic parts exist."""
 
-    synth: SynthConfig = field(default_factory=lambda: SynthConfig(product="watch", width=320, height=240,
-                                                                   n_views=20))
-    run: RunConfig = field(default_factory=lambda: RunConfig(train=TrainConfig(budget_minutes=2.5)))
+    # the studio set; one ring of 20 photos at 40 degrees, high enough to see the floor's mat round the
+    # stand that SfM needs (from 30 degrees and lower the ring's far side does not register)
+    synth: SynthConfig = field(default_factory=lambda: SynthConfig(product="watch", set="studio", width=320,
+                                                                   height=240, n_views=20, elevation_deg=40.0))
+    # the studio's field box: around its SfM points (stand, product, the floor's mat) with a margin that
+    # takes in the whole mat; beyond it lies only plain paper, for the environment map
+    run: RunConfig = field(default_factory=lambda: RunConfig(train=TrainConfig(
+        budget_minutes=2.5, box="points", box_margin=0.12)))
     clip_frames: int = 30
     dynamic: bool = True  # train the clip and compose it (when vitrina.train.dynamic / vitrina.compose exist)
     dynamic_budget_minutes: float = 1.5
