@@ -34,9 +34,9 @@ class Lighting:
 
 
 LIGHTING = {"room": Lighting(tuple(LIGHT_POSITION.tolist()), AMBIENT, DIFFUSE),
-            # a gridded softbox above the product and even fill: its pool of light ends on the floor
-            # around the stand, the floor beyond and the walls stay plain
-            "studio": Lighting((0.45, -0.75, 3.1), 0.6, 0.55, cone=(9.0, 18.0), highlight=0.6, spread=0.5)}
+            # a gridded softbox above the product and even fill: its pool of light ends on the floor's
+            # mat round the stand, the floor beyond and the walls stay plain
+            "studio": Lighting((0.45, -0.75, 3.1), 0.6, 0.55, cone=(7.0, 14.0), highlight=0.6, spread=0.5)}
 PATTERNS = ("ring", "hemisphere")
 HEMISPHERE_ELEVATIONS_DEG = (5.0, 60.0)
 FIRST_AZIMUTH_DEG = -90.0  # view 0 looks at the watch dial (from -y)

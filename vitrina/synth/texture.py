@@ -175,7 +175,9 @@ def _room(tx: Noise, p, part, fp):
 
 # the paper sweep; the floor mat's two tones and its dark and light chips
 _STUDIO = _rgb("#e2dfda", "#c8c0b2", "#6e6558", "#2e2a26", "#f4efe6")
-STUDIO_MAT = (1.1, 1.6)  # the floor's texture is full within this radius of the stand's axis, plain beyond
+# the floor's texture is full within this radius of the stand's axis, plain beyond: small, since a
+# field box around the SfM points must hold the whole mat (a larger box has coarser voxels)
+STUDIO_MAT = (0.8, 1.25)
 
 
 def _studio(tx: Noise, p, part, fp):
