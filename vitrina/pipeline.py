@@ -66,9 +66,11 @@ class DemoConfig:
     synth: SynthConfig = field(default_factory=lambda: SynthConfig(product="watch", set="studio", width=320,
                                                                    height=240, n_views=20, elevation_deg=40.0))
     # the studio's field box: around its SfM points (stand, product, the floor's mat) with a margin that
-    # takes in the whole mat; beyond it lies only plain paper, for the environment map
+    # takes in the whole mat; beyond it lies only plain paper, for the environment map. The grid grows
+    # sooner and finer than the default: the short budget's steps go to the watch's detail
     run: RunConfig = field(default_factory=lambda: RunConfig(train=TrainConfig(
-        budget_minutes=2.5, box="points", box_margin=0.12)))
+        budget_minutes=2.5, box="points", box_margin=0.12,
+        resolution_schedule=((0.0, 64), (0.1, 112), (0.25, 176), (0.4, 224)))))
     clip_frames: int = 30
     dynamic: bool = True  # train the clip and compose it (when vitrina.train.dynamic / vitrina.compose exist)
     dynamic_budget_minutes: float = 1.5
