@@ -96,6 +96,7 @@ TRAIN_LINES = {
     "dynamic shared flags": ["--dynamic", "--budget-minutes", "3", "--max-steps", "50", "--box", "points",
                              "--sh-degree", "1", "--matte", "--image-scale", "0.5"],
     "dynamic box": ["--dynamic", "--dynamic-box=-1,-1,-0.5,1,1,1.5"],
+    "turntable": ["--dynamic", "--motion", "turntable"],
     "deform everywhere wins": ["--dynamic", "--dynamic-box=-1,-1,-1,1,1,1", "--deform-everywhere", "--no-time-loss"],
     "dynamic set last": ["--dynamic", "--deform-everywhere", "--set", "region=masks", "--set", "time_weight=0.1"],
     "dynamic keeps its priors and ndc": ["--dynamic", "--priors", "none", "--no-ndc"],
@@ -121,6 +122,7 @@ TRAIN_CONFIGS = {
     "dynamic shared flags": ["DynamicTrainConfig", {"budget_minutes": 3.0, "max_steps": 50, "field.sh_degree": 1,
                                                     "box": "points", "image_scale": 0.5, "matte": True}],
     "dynamic box": ["DynamicTrainConfig", {"region": "box", "region_box": [[-1.0, -1.0, -0.5], [1.0, 1.0, 1.5]]}],
+    "turntable": ["DynamicTrainConfig", {"motion": "turntable"}],
     "deform everywhere wins": ["DynamicTrainConfig", {"time_weight": 0.0, "region": "scene",
                                                       "region_box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]}],
     "dynamic set last": ["DynamicTrainConfig", {"time_weight": 0.1, "region": "masks"}],
@@ -244,7 +246,7 @@ def test_every_training_flag_sets_config_fields_and_defaults_to_theirs():
         if not row.switch and value is not None:  # the default value gives the config's own settings
             assert row.settings(value) == {name: setting(config, name) for name in row.fields}, row.name
     assert [r.name for r in FLAGS if r.only == "dynamic"] == [  # the order of the refusal without --dynamic
-        "--matte", "--dynamic-box", "--deform-everywhere", "--no-time-loss", "--image-scale"]
+        "--matte", "--dynamic-box", "--deform-everywhere", "--motion", "--no-time-loss", "--image-scale"]
 
 
 def test_train_help_lists_every_training_flag_with_the_configs_defaults(capsys):

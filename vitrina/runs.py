@@ -87,8 +87,7 @@ class DynamicRun(Run):
         state = meta.dynamic
         if state is None:
             raise VitrinaError(f"{self.path} holds a static field; train it with --dynamic")
-        deformation = DeformationField(DeformationFieldConfig(**state["deformation_config"]), torch.zeros(2, 3))
-        deformation.load_state_dict(state["deformation"])
+        deformation = DeformationField.from_state(DeformationFieldConfig(**state["deformation_config"]), state["deformation"])
         appearance = None
         if state["appearance"] is not None:
             appearance = TimeAppearance(state["appearance"]["logits"].shape[0])

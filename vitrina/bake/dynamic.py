@@ -78,13 +78,24 @@ def quantize_displacement(grids: np.ndarray) -> tuple[np.ndarray, tuple, tuple]:
     return q, tuple(float(v) for v in lo), tuple(float(v) for v in lo + span * (hi > lo))
 
 
+def keyframes_for(dynamic: DeformedField, keyframes: int | None = None) -> int:
+    """``keyframes``, or by default 16 (Δ's motion is smooth in time) and one every 10 degrees of a turn:
+    displacements interpolated linearly between keyframes cut the turn's arc by its chord (at 10
+    degrees, 0.4 % of the radius)."""
+    if keyframes is not None:
+        return keyframes
+    rigid = dynamic.deformation.rigid
+    return 16 if rigid is None else max(16, int(np.ceil(abs(float(rigid.turns)) * 36)) + 1)
+
+
 @torch.no_grad()
-def bake_dynamic_object(dynamic: DeformedField, config: BakeConfig, background=(1.0, 1.0, 1.0), keyframes: int = 16,
-                        deformation_dims: int = 32, time_range=(0.0, 1.0), transform=None,
-                        log=print) -> tuple[DynamicObject, dict]:
+def bake_dynamic_object(dynamic: DeformedField, config: BakeConfig, background=(1.0, 1.0, 1.0),
+                        keyframes: int | None = None, deformation_dims: int = 32, time_range=(0.0, 1.0),
+                        transform=None, log=print) -> tuple[DynamicObject, dict]:
     """``(the dynamic object, its report)``: the canonical field over the positions the region maps to,
     Δ as ``keyframes`` displacement grids; ``transform`` (object -> world 4x4, a similarity) places it."""
     start = time.perf_counter()
+    keyframes = keyframes_for(dynamic, keyframes)
     grids, lo, hi = displacement_grids(dynamic, keyframes, deformation_dims)
     canonical_box = torch.stack([torch.maximum(torch.as_tensor(lo), dynamic.canonical.box[0]),
                                  torch.minimum(torch.as_tensor(hi), dynamic.canonical.box[1])]).float()
@@ -109,7 +120,7 @@ def bake_dynamic_object(dynamic: DeformedField, config: BakeConfig, background=(
 
 @torch.no_grad()
 def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, background=(1.0, 1.0, 1.0),
-                 keyframes: int = 16, deformation_dims: int = 32, time_range=(0.0, 1.0), log=print):
+                 keyframes: int | None = None, deformation_dims: int = 32, time_range=(0.0, 1.0), log=print):
     """``(asset with the static part, the dynamic object in it, report)`` for a run's deformed field."""
     log("  static part (outside the dynamic region)")
     result = bake(_StaticPart(dynamic), config, occupancy, background=background, log=log)
@@ -120,7 +131,7 @@ def bake_dynamic(dynamic: DeformedField, config: BakeConfig, occupancy=None, bac
     return result.asset, report
 
 
-def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 16, log=print) -> dict:
+def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int | None = None, log=print) -> dict:
     from vitrina import runs
     from vitrina.asset import write_asset
 
@@ -136,7 +147,7 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int = 
     return report
 
 
-def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int = 16, log=print) -> dict:
+def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int | None = None, log=print) -> dict:
     """A composition (``vitrina compose``): the static run's field as the static object and the dynamic
     run's product as a dynamic object placed by the composition's similarity."""
     from vitrina.asset import write_asset

@@ -73,9 +73,11 @@ class DeformationField(torch.nn.Module):
     canonical grid first fits the time average of the clip.
     """
 
-    def __init__(self, config: DeformationFieldConfig, box):
+    def __init__(self, config: DeformationFieldConfig, box, rigid: torch.nn.Module | None = None):
         super().__init__()
         self.config = config
+        # the rigid part (a :class:`~vitrina.fields.motion.Turntable`), added to the MLP's residual
+        self.rigid = rigid
         self.register_buffer("box", torch.as_tensor(box, dtype=torch.float32).reshape(2, 3))
         h = config.hidden
         self.mlp = torch.nn.Sequential(torch.nn.Linear(config.input_dim(), h), torch.nn.ReLU(),
@@ -94,9 +96,19 @@ class DeformationField(torch.nn.Module):
         return torch.cat([positional_encoding(x, cfg.position_frequencies),
                           positional_encoding(times[:, None].to(x.dtype), cfg.time_frequencies)], -1)
 
+    @classmethod
+    def from_state(cls, config: DeformationFieldConfig, state: dict) -> "DeformationField":
+        """The field a checkpoint's ``state_dict`` describes (its rigid part too, when it has one)."""
+        from vitrina.fields.motion import Turntable
+
+        field = cls(config, torch.zeros(2, 3), Turntable() if "rigid.turns" in state else None)
+        field.load_state_dict(state)
+        return field
+
     def forward(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
-        # tanh bounds the displacement: no sample can be sent arbitrarily far into the canonical grid
-        return self.config.max_displacement * torch.tanh(self.mlp(self.features(points, times))) * self.half_size
+        # tanh bounds the residual: no sample can be sent arbitrarily far into the canonical grid
+        delta = self.config.max_displacement * torch.tanh(self.mlp(self.features(points, times))) * self.half_size
+        return delta if self.rigid is None else delta + self.rigid(points, times)
 
     def displace(self, points: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
         """:meth:`forward`'s values, with a backward for the renderer: it differentiates only the rows
@@ -105,7 +117,8 @@ class DeformationField(torch.nn.Module):
         first, second, last = self.mlp[0], self.mlp[2], self.mlp[4]
         y = _MLPRows.apply(self.features(points, times), first.weight, first.bias, second.weight, second.bias,
                            last.weight, last.bias)
-        return self.config.max_displacement * y * self.half_size
+        delta = self.config.max_displacement * y * self.half_size
+        return delta if self.rigid is None else delta + self.rigid(points, times)
 
     @property
     def parameter_count(self) -> int:

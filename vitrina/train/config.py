@@ -117,6 +117,9 @@ class DynamicTrainConfig(TrainConfig):
     depth_prior: bool = False
     deformation: DeformationFieldConfig = dataclass_field(default_factory=DeformationFieldConfig)
     deformation_lr: float = 2e-3  # Adam on Δ; decays with the grid's rate
+    # free: Δ alone; turntable: one rigid turn about an axis, estimated from the label maps, the product
+    # trained still in its own frame by the static trainer (vitrina/train/turntable.py; the product alone)
+    motion: Literal["free", "turntable"] = "free"
     time_weight: float = 0.05  # L_time; 0: the ablation without it
     time_points: int = 2048  # points of the region L_time is evaluated on per step
     # where Δ acts: from the label maps when there are some (auto), the label maps, region_box, or the

@@ -157,7 +157,7 @@ class DynamicModel(StaticModel):
     def load_extra_state(self, state: dict, extra: dict | None) -> None:
         dynamic = None if extra is None else extra.get("dynamic")
         if dynamic is not None:
-            self.deformation.load_state_dict(dynamic["deformation"])
+            self.deformation = DeformationField.from_state(self.config.deformation, dynamic["deformation"])
             if self.appearance is not None and dynamic.get("appearance") is not None:
                 self.appearance.load_state_dict(dynamic["appearance"])
             self.region = DynamicRegion.from_state(dynamic["region"])

@@ -123,6 +123,9 @@ FLAGS = (
          to=lambda text: ("box", parse_box(text)), only="dynamic", metavar="x0,y0,z0,x1,y1,z1"),
     Flag("--deform-everywhere", ("region",), "deformation over the whole scene box (the ablation of the local region)",
          to=("scene",), only="dynamic"),  # after --dynamic-box: it wins
+    Flag("--motion", ("motion",), "free: the deformation field alone (default {default}); turntable: the product "
+                                  "turns about one axis (estimated from the label maps) plus the deformation as a "
+                                  "residual", only="dynamic"),
     Flag("--no-time-loss", ("time_weight",), "without L_time (ablation)", to=(0.0,), only="dynamic"),
     Flag("--image-scale", ("image_scale",), "resize images on load, e.g. 0.5 for D-NeRF's 800 px (default {default})",
          only="dynamic"),

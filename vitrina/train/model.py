@@ -171,6 +171,10 @@ class StaticModel:
     def load_extra_state(self, state: dict, extra: dict | None) -> None:
         """Restore :meth:`extra_state` and the checkpoint's model metadata ``extra``."""
 
+    def saved_occupancy(self):
+        """The occupancy a checkpoint keeps: where the run's renderers sample (world space)."""
+        return self.occupancy
+
     def checkpoint_extra(self) -> dict:
         """More metadata for ``field.pt`` (a dynamic model's deformation)."""
         return {}

@@ -24,6 +24,7 @@ from vitrina.checkpoint import load_checkpoint, save_checkpoint
 from vitrina.train.clips import dynamic_labels, load_dynamic_scene, matte_scene
 from vitrina.train.config import DynamicTrainConfig, TrainConfig
 from vitrina.train.dynamic import DynamicTrainer
+from vitrina.train.turntable import TurntableTrainer
 from vitrina.train.trainer import Trainer
 
 
@@ -121,6 +122,8 @@ def _load_scene(data: Path, config: TrainConfig, train_views, holdout_views):
         return (scene, *choose_views(scene, train_views, holdout_views), config)
     scene = load_dynamic_scene(data, config.image_scale)
     train, holdout = choose_views(scene, train_views, holdout_views)
+    if config.motion == "turntable" and not config.matte:  # only the product turns (vitrina/train/turntable.py)
+        config = replace(config, matte=True)
     if config.matte:
         scene = matte_scene(scene, dynamic_labels(scene, config.dynamic_labels), config.matte_color, data, train)
         config = replace(config, matte_color=tuple(float(c) for c in scene.background), background="constant")
@@ -148,7 +151,8 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
         log(f"matted onto {list(config.matte_color)}: the product alone, on a constant background")
     log(f"{scene.format} {'clip' if dynamic else 'scene'}: {len(train)} training {'frames' if dynamic else 'views'}, "
         f"{len(holdout)} held out; budget {config.budget_minutes:g} min / {config.max_steps} steps")
-    trainer = (DynamicTrainer if dynamic else Trainer)(scene, config, train, log=lambda record: None)
+    trainer_class = (TurntableTrainer if config.motion == "turntable" else DynamicTrainer) if dynamic else Trainer
+    trainer = trainer_class(scene, config, train, log=lambda record: None)
     for note in trainer.notes:
         log(note)
     if not resume:
@@ -163,7 +167,7 @@ def train_run(data: Path, out: Path, config: TrainConfig, train_views: str | Non
         field, occupancy, extra, state = load_checkpoint(out, restart_cmd)
         if dynamic and extra.get("dynamic") is None:
             raise VitrinaError(f"{out}'s checkpoint holds no deformation field; start again with {restart_cmd}")
-        trainer.load_state(field.densified() if dynamic else field, occupancy, state, extra)
+        trainer.load_state(field.densified() if isinstance(trainer, DynamicTrainer) else field, occupancy, state, extra)
         saved_step = trainer.step
         log(f"resumed at step {trainer.step} ({trainer.elapsed:.0f} s trained)")
 
@@ -197,7 +201,7 @@ def save_run_checkpoint(out: Path, trainer: Trainer) -> int:
     seen = None if trainer.envmap is None else trainer.envmap.mean_seen(trainer.rays.dirs)
     meta = {"step": trainer.step, "envmap": envmap, "background": trainer.background.clone(),
             "background_seen": seen, "step_ratio": trainer.step_ratio, "early_stop": trainer.config.early_stop}
-    return save_checkpoint(out, trainer.field, trainer.occupancy, meta | trainer.model.checkpoint_extra(),
+    return save_checkpoint(out, trainer.field, trainer.model.saved_occupancy(), meta | trainer.model.checkpoint_extra(),
                            trainer.state_dict())
 
 

@@ -81,7 +81,7 @@ class Growth:
     def grow(self, trainer: "Trainer", resolution: int) -> None:
         model, cfg = trainer.model, trainer.config
         box = model.field.box.clone()
-        occupancy_known = trainer.step >= cfg.occupancy_warmup and bool(model.occupancy.occupied.any())
+        occupancy_known = self.occupancy_known(trainer)
         if cfg.shrink_box and occupancy_known:
             cells = model.occupancy.occupied.nonzero()
             g, m = model.occupancy.resolution, cfg.shrink_margin
@@ -111,6 +111,11 @@ class Growth:
                     "step": state["step"].clone(), "exp_avg": carry(state["exp_avg"]),
                     "exp_avg_sq": carry(state["exp_avg_sq"]).clamp_(min=0.0)}
         trainer.optimizer.state.update(envmap_state)
+
+    @staticmethod
+    def occupancy_known(trainer: "Trainer") -> bool:
+        """Whether the occupancy says where the surface is (then the box shrinks and the grid is sparse)."""
+        return trainer.step >= trainer.config.occupancy_warmup and bool(trainer.model.occupancy.occupied.any())
 
     @staticmethod
     def _vertices_near_occupied(occ: OccupancyGrid, box: torch.Tensor, resolution: int, margin: int) -> torch.Tensor:
