@@ -264,3 +264,67 @@ def test_matte_isolates_the_product_and_its_alpha_loss_makes_it_opaque(clip):
     bare = replace(scene, masks=None, mask_classes={})
     with pytest.raises(VitrinaError, match="--matte needs label maps"):
         matte_scene(bare, labels, color, "clip")
+
+
+@pytest.fixture(scope="module")
+def opaque_dynamic():
+    """An opaque orange ball (one color everywhere, so any other color in a picture is an artefact)
+    moving by a small random Δ inside its region, and a small static cube outside the region (the
+    static object needs a brick), baked like dynamic_asset: the region's static bricks are all added
+    by the player for the object."""
+    from vitrina.bake import BakeConfig
+    from vitrina.bake.dynamic import bake_dynamic
+
+    torch.manual_seed(0)
+    canonical = GridField(GridFieldConfig(), BOX, resolution=24)
+    region_box = torch.tensor([[-0.6] * 3, [0.6] * 3])
+    deformation = DeformationField(DeformationFieldConfig(), region_box)
+    t = torch.linspace(-1, 1, 24)
+    p = torch.stack(torch.meshgrid(t, t, t, indexing="ij"), -1).view(-1, 3)
+    solid = (p.norm(dim=-1) < 0.4) | ((p - torch.tensor([0.8, 0.8, -0.8])).abs().amax(-1) < 0.12)
+    with torch.no_grad():
+        canonical.density[:, 0] = torch.where(solid, 60.0, -30.0)
+        canonical.color[:] = torch.logit(torch.tensor(ORANGE))
+        for q in deformation.parameters():
+            q.normal_(0, 0.3)
+        for q in deformation.mlp.parameters():
+            q.mul_(0.15)
+    field = DeformedField(canonical, deformation, DynamicRegion(region_box, 1))
+    config = BakeConfig(resolution=32, samples=2, levels=1, check_views=2, check_size=16, prune_k=None, prune_psnr=None,
+                        adaptive_samples=2)
+    asset, _ = bake_dynamic(field, config, None, (1.0, 1.0, 1.0), keyframes=8, deformation_dims=12, log=lambda m: None)
+    return field, asset
+
+
+ORANGE = (0.9, 0.55, 0.25)
+
+
+def test_player_shows_no_dark_fringe_where_it_adds_bricks_for_the_dynamic_object(opaque_dynamic):
+    """Issue 33: the empty voxels of the bricks the player adds for the object held black, which the
+    trilinear reads mixed into the colour at the object's edges."""
+    from vitrina.player import RenderConfig, orbit_cameras
+    from vitrina.player.dynamic import AnimatedScene
+    from vitrina.render.joint import PlacedField, render_image_joint
+
+    field, asset = opaque_dynamic
+    animated = AnimatedScene(asset)
+    cams = orbit_cameras(np.asarray(asset.box), 2, 48, 48)
+    config = RenderConfig(step_ratio=0.5, early_stop=1e-3, lod=False)
+
+    def own_color(out):  # the color of what the ray met: the picture without the white background's share
+        alpha = out["opacity"][..., None]
+        return (out["rgb"] - (1 - alpha)) / np.maximum(alpha, 1e-6)
+
+    for u in (0.0, 0.6):
+        for i in range(2):
+            out = animated.render(cams, i, config, clip=u)
+            ref = render_image_joint([PlacedField(field)], cams, i, u, 0.02, torch.ones(3), 1e-3)
+            # black in the added bricks falls below the bound; what is left above it is the silhouette,
+            # which the 32^3 level draws a little wider than the field
+            assert psnr(out["rgb"], ref["rgb"]) > 30.5, (u, i)
+            edge = (ref["opacity"] > 0.05) & (ref["opacity"] < 0.95) & (out["opacity"] > 0.05)
+            assert edge.sum() >= 10
+            # at the edges the player shows the field's own color, not a darker one
+            ratio = own_color(out)[edge].mean() / own_color(ref)[edge].mean()
+            assert ratio > 0.99, (u, i, ratio)
+            assert np.abs(own_color(out)[edge].mean(0) - ORANGE).max() < 0.01

@@ -71,9 +71,10 @@ def in_region(deformation: Deformation, points: np.ndarray) -> np.ndarray:
     return inside & (deformation.region[idx[:, 0], idx[:, 1], idx[:, 2]] > 0)
 
 
-def sample_level(level: SparseLevel, points: np.ndarray) -> np.ndarray:
+def sample_level(level: SparseLevel, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(P, 4)`` rgb + density of a level at world ``points`` (the player's trilinear rule: density 0
-    outside and in empty bricks, color renormalised over the voxels that exist)."""
+    outside and in empty bricks, color renormalised over the voxels that exist), and ``(P,)`` whether
+    any of the 8 voxels exists (else the color is 0 and means nothing)."""
     b = level.brick_size
     g = (points - level.origin) / level.voxel_size - 0.5
     base = np.floor(g).astype(np.int64)
@@ -94,8 +95,9 @@ def sample_level(level: SparseLevel, points: np.ndarray) -> np.ndarray:
         density[ok] += w[ok] * values[:, 3]
         rgb[ok] += w[ok, None] * values[:, :3]
         wsum[ok] += w[ok]
-    rgb = rgb / np.maximum(wsum, 1e-12)[:, None]
-    return np.concatenate([rgb, density[:, None]], 1)
+    valid = wsum > 1e-12
+    rgb = np.where(valid[:, None], rgb / np.maximum(wsum, 1e-12)[:, None], 0.0)
+    return np.concatenate([rgb, density[:, None]], 1), valid
 
 
 def _world_to_object(transform) -> tuple[np.ndarray, np.ndarray, float]:
@@ -104,8 +106,9 @@ def _world_to_object(transform) -> tuple[np.ndarray, np.ndarray, float]:
     return np.linalg.inv(m), m[:3, :3], scale
 
 
-def merge_dynamic(level: SparseLevel, k: int, obj: DynamicObject, canonical: list[SparseLevel], u: float) -> SparseLevel:
-    """Static ``level`` (index k) with ``obj`` at clip time ``u`` joined into its voxels."""
+def _object_voxels(level: SparseLevel, k: int, obj: DynamicObject, canonical: list[SparseLevel], u: float):
+    """The voxels of ``level`` (index k) whose centres lie in ``obj``'s region: ``(ijk (N, 3), density
+    per world unit (N,), color (N, 3), whether the canonical read found a voxel (N,))`` at clip time u."""
     inv, linear, scale = _world_to_object(obj.transform)
     d = obj.deformation
     corners = np.stack(np.meshgrid(*np.array(d.region_box).T, indexing="ij"), -1).reshape(-1, 3)
@@ -113,36 +116,58 @@ def merge_dynamic(level: SparseLevel, k: int, obj: DynamicObject, canonical: lis
     lo = np.clip(np.floor((world.min(0) - level.origin) / level.voxel_size).astype(np.int64), 0, level.dims)
     hi = np.clip(np.ceil((world.max(0) - level.origin) / level.voxel_size).astype(np.int64), 0, level.dims)
     if np.any(hi <= lo):
-        return level
+        return np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0, bool)
     ijk = np.stack(np.meshgrid(*[np.arange(a, c) for a, c in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
     centres = level.origin + (ijk + 0.5) * level.voxel_size
     local = centres @ inv[:3, :3].T + inv[:3, 3]
     inside = in_region(d, local)
     ijk, local = ijk[inside], local[inside]
-    if not len(ijk):
-        return level
     moved = local + displacement_at(d, u, local)
-    dyn = sample_level(canonical[min(k, len(canonical) - 1)], moved)
-    sigma_d = dyn[:, 3] / scale  # density per world unit
-    rgb_d = dyn[:, :3] * gain_at(d, u)
+    dyn, valid = sample_level(canonical[min(k, len(canonical) - 1)], moved)
+    return ijk, dyn[:, 3] / scale, dyn[:, :3] * gain_at(d, u), valid
+
+
+def merge_dynamic(level: SparseLevel, k: int, objects: list[tuple[DynamicObject, list[SparseLevel], float]]) -> SparseLevel:
+    """Static ``level`` (index k) with each ``(object, its canonical levels, clip time u)`` joined into
+    its voxels, one object after the other in file order (docs/asset-format.md, "Dynamic objects").
+
+    Where the static level has no brick, one is added if some voxel of it gets density; a voxel of
+    such a brick takes the color the object reads there even where that density is 0 (as a static
+    bake stores the field's color in every voxel of a stored brick), so that the trilinear reads
+    next to the object's surface do not mix in black."""
     b = level.brick_size
+    parts = [_object_voxels(level, k, obj, canonical, u) for obj, canonical, u in objects]
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        return level
+    dims = np.array(level.dims, np.int64)
+    ids = [(p[0][:, 0] * dims[1] + p[0][:, 1]) * dims[2] + p[0][:, 2] for p in parts]
+    voxels = np.unique(np.concatenate(ids))
+    ijk = np.stack([voxels // (dims[1] * dims[2]), (voxels // dims[2]) % dims[1], voxels % dims[2]], 1)
     bricks = ijk // b
+    slot = ((ijk[:, 0] % b) * b + ijk[:, 1] % b) * b + ijk[:, 2] % b
+    static_brick = level.indirection[bricks[:, 0], bricks[:, 1], bricks[:, 2]]
+    stored = static_brick >= 0
+    sigma, color = np.zeros(len(voxels)), np.zeros((len(voxels), 3))
+    static = level.rgba[static_brick[stored], slot[stored]]
+    sigma[stored], color[stored] = static[:, 3], static[:, :3]
+    for (_, sigma_d, rgb_d, valid), where in zip(parts, ids):
+        at = np.searchsorted(voxels, where)
+        total = sigma[at] + sigma_d
+        # one medium: densities add, colors weighted by density; where both are 0 the static color,
+        # or in an added brick the object's color (where its read found a voxel)
+        joined = (sigma[at, None] * color[at] + sigma_d[:, None] * rgb_d) / np.maximum(total, 1e-12)[:, None]
+        empty = np.where((~stored[at] & valid)[:, None], rgb_d, color[at])
+        color[at] = np.where((total > 0)[:, None], joined, empty)
+        sigma[at] = total
     ind = level.indirection.copy()
-    needed = np.unique(bricks[(sigma_d > 0) & (ind[bricks[:, 0], bricks[:, 1], bricks[:, 2]] < 0)], axis=0)
-    rgba = level.rgba
+    needed = np.unique(bricks[~stored & (sigma > 0)], axis=0)
+    rgba = np.concatenate([level.rgba, np.zeros((len(needed), b ** 3, 4), np.float32)])
     if len(needed):
-        ind[needed[:, 0], needed[:, 1], needed[:, 2]] = np.arange(len(needed)) + len(rgba)
-        rgba = np.concatenate([rgba, np.zeros((len(needed), b ** 3, 4), np.float32)])
-    else:
-        rgba = rgba.copy()
+        ind[needed[:, 0], needed[:, 1], needed[:, 2]] = np.arange(len(needed)) + len(level.rgba)
     brick = ind[bricks[:, 0], bricks[:, 1], bricks[:, 2]]
     ok = brick >= 0
-    voxel = ((ijk[:, 0] % b) * b + ijk[:, 1] % b) * b + ijk[:, 2] % b
-    static = rgba[brick[ok], voxel[ok]]
-    sigma = static[:, 3] + sigma_d[ok]
-    color = (static[:, 3:4] * static[:, :3] + sigma_d[ok, None] * rgb_d[ok]) / np.maximum(sigma, 1e-12)[:, None]
-    color = np.where((sigma > 0)[:, None], color, static[:, :3])
-    rgba[brick[ok], voxel[ok]] = np.concatenate([color, sigma[:, None]], 1).astype(np.float32)
+    rgba[brick[ok], slot[ok]] = np.concatenate([color[ok], sigma[ok, None]], 1).astype(np.float32)
     return SparseLevel(level.voxel_size, level.origin, level.dims, level.brick_size, ind, rgba)
 
 
@@ -159,10 +184,9 @@ class AnimatedScene:
     def at(self, seconds: float | None = None, clip: float | None = None) -> PlayerScene:
         """The scene at ``seconds`` of playback (each object loops at its ``loop_hz``), or at the
         normalised clip time ``clip`` in [0, 1] for every object (a dataset frame's ``time``)."""
-        levels = self.static
-        for obj, canonical in zip(self.asset.dynamic, self.canonical):
-            u = clip if clip is not None else clip_time(obj, seconds or 0.0)
-            levels = [merge_dynamic(level, k, obj, canonical, u) for k, level in enumerate(levels)]
+        objects = [(obj, canonical, clip if clip is not None else clip_time(obj, seconds or 0.0))
+                   for obj, canonical in zip(self.asset.dynamic, self.canonical)]
+        levels = [merge_dynamic(level, k, objects) for k, level in enumerate(self.static)]
         return PlayerScene(levels, self.asset.static.lod_bands, self.asset.box, self.asset.background)
 
     def render(self, cameras, i: int, config: RenderConfig = RenderConfig(), background=None,

@@ -16,8 +16,9 @@
 //   PASS_RESAMPLE: one fragment per voxel of the static bricks that a region reaches (the "dynamic
 //     slots", listed at load): the merged voxel at the current time, as float bits;
 //   PASS_ALLOCATE: one fragment per slot: whether the brick holds any dynamic density. Where the
-//     static level has no brick the player adds one only then, and its voxels without density are
-//     stored zeros (black, density 0) that count in the color weights like any stored voxel;
+//     static level has no brick the player adds one only then; its voxels without density hold the
+//     color the object reads there (black only where no object's read found a voxel), as a static
+//     bake stores the field's color in every voxel of a brick, so they darken no trilinear read;
 //   neither: the march, reading merged voxels in slot bricks and static ones elsewhere.
 // The renderer compiles this file once per pass, with "#define PASS_..." after the first line, and
 // runs the two passes whenever the time changes (Renderer.setTime), not per frame.
@@ -395,7 +396,8 @@ void main() {
   float sigma = 0.0;
   vec3 rgb = vec3(0.0);
   int brick = brickAt(k, entry.xyz).x;
-  if (brick >= 0) {
+  bool stored = brick >= 0;
+  if (stored) {
     uvec2 q = voxelAt(brick, local);
     sigma = decodeDensity(q.g, k);
     rgb = decodeRgb(q.r, k);
@@ -411,9 +413,11 @@ void main() {
       Reading d = sampleSlot(uCanonical[j] + min(k, uCanonicalLevels[j] - 1), o + displacementAt(j, o), vec3(0.0));
       float sigmaD = d.sigma / uScale[j];  // per world unit
       vec3 rgbD = d.rgb * uGain[j];
-      // one medium: densities add, colors weighted by density (the static color where both are 0)
+      // one medium: densities add, colors weighted by density; where both are 0 the static color,
+      // or in an added brick the object's color (where its read found a voxel)
       float total = sigma + sigmaD;
       if (total > 0.0) rgb = (sigma * rgb + sigmaD * rgbD) / total;
+      else if (!stored && d.valid) rgb = rgbD;
       sigma = total;
     }
   }
