@@ -6,7 +6,8 @@
 Cases: ``deformation``, ``collision`` (D-NeRF at 400x400: images and per-frame intrinsics halved),
 ``lego_tiny`` (100x100 npz), the ablations ``deformation_no_time`` (L_time off) and
 ``deformation_everywhere`` (Δ over the whole scene box instead of the dynamic region), and
-``compose`` (synth room + separately captured turning watch, 4 stand markers + 2 outliers).
+``compose`` (synth room + separately captured turning watch, 4 stand markers + 2 outliers), ``turntable``
+and ``turntable_free`` (the demo's turning watch with ``--motion turntable`` and with the deformation alone).
 Test PSNR / SSIM are on every ``--every``-th test frame. Dynamic SSIM: SSIM between consecutive renders
 of a fixed camera (the first test camera, half size) over ``--dynamic-frames`` consecutive frame
 times from t = 0.4 (D-NeRF has one camera per time, so there is no ground-truth sequence to compare
@@ -35,7 +36,7 @@ SCENES = {"deformation": ("dnerf_deformation", 0.5), "collision": ("dnerf_collis
           "lego_tiny": ("dnerf_lego_tiny", 1.0)}
 ABLATIONS = {"deformation_no_time": ("deformation", {"time_weight": 0.0}),
              "deformation_everywhere": ("deformation", {"region": "scene"})}
-CASES = list(SCENES) + list(ABLATIONS) + ["compose", "cost"]
+CASES = list(SCENES) + list(ABLATIONS) + ["compose", "cost", "turntable", "turntable_free"]
 
 
 def machine() -> dict:
@@ -109,6 +110,47 @@ def run_compose(budget: float) -> dict:
             "composite_psnr_blend_0.95": fixed["psnr"], **machine()}
 
 
+def run_turntable(case: str, budget: float, max_steps: int | None = None) -> dict:
+    """The demo's clip (the watch turning once in the studio, a handheld camera sweeping 180 degrees against
+    it, 30 frames at 320x240, steady light), every 5th frame held out, the product matted: ``turntable``
+    (``--motion turntable``) or ``turntable_free`` (the deformation field alone). Held-out PSNR over the
+    frame (against the matted frames) and inside the product's label maps less their edge pixels (which
+    the matted render mixes with the matte and the frame with the set)."""
+    import cv2
+
+    from vitrina import runs
+    from vitrina.datasets import write_scene
+    from vitrina.synth import SynthConfig, product_yaw, render_dynamic
+    from vitrina.train.clips import matte_scene
+    from vitrina.train.run import train_run
+
+    synth = SynthConfig(product="watch", set="studio", width=320, height=240, elevation_deg=40.0, pulse_amount=0.0)
+    motion = "free" if case == "turntable_free" else "turntable"
+    with tempfile.TemporaryDirectory(prefix="vitrina-turntable-") as tmp:
+        tmp = Path(tmp)
+        write_scene(render_dynamic(synth, 30), tmp / "clip")
+        config = DynamicTrainConfig(budget_minutes=budget, matte=True, motion=motion,
+                                    **({"max_steps": max_steps} if max_steps else {}))
+        start_load = os.getloadavg()
+        summary = train_run(tmp / "clip", tmp / "run", config, holdout_views="::5", log=lambda r: None)
+        saved = json.loads((tmp / "run" / "config.json").read_text())
+        clip = load(tmp / "clip")
+        matted = matte_scene(clip, [PRODUCT], saved["train"]["matte_color"], tmp / "clip")
+        render = runs.open(tmp / "run").renderer()
+        whole, inside = [], []
+        for i in saved["holdout_frames"]:
+            image = render(clip.cameras, i, float(clip.times[i]))
+            mask = cv2.erode((clip.load_mask(i) == PRODUCT).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            whole.append(psnr(image, matted.load_image(i)))
+            inside.append(psnr(image, clip.load_image(i), mask))
+    turn = saved["resolved"].get("turntable", {}).get("value")
+    return {"case": case, "scene": "synth studio watch clip", "size": "320x240", "budget_min": budget,
+            "train_s": summary["seconds"], "steps": summary["steps"], "psnr_matted": float(np.mean(whole)),
+            "psnr_in_mask": float(np.mean(inside)), "test_frames": len(whole),
+            "turns": None if turn is None else turn["turns"], "turns_truth": float(product_yaw(synth, 1.0) / (2 * np.pi)),
+            "load_avg_start": start_load, **machine()}
+
+
 def run_cost(points: int = 200_000, repeats: int = 3) -> dict:
     """The player's choice (docs/asset-format.md): Δ per sample from the MLP vs from keyframe grids."""
     import torch
@@ -180,7 +222,7 @@ def report() -> None:
                 "Δ params", "object params", "load"):
         table.add_column(col)
     for name, r in rows.items():
-        if name in ("compose", "cost"):
+        if name in ("compose", "cost") or name.startswith("turntable"):
             continue
         spr = r.get("samples_per_ray")
         table.add_row(name, r["size"], f"{r['train_s'] / 60:.1f} min", str(r["steps"]), f"{r['train_s'] / max(r['steps'], 1):.2f}",
@@ -196,6 +238,11 @@ def report() -> None:
                       f"composite PSNR {c['composite_psnr']:.2f} dB / SSIM {c['composite_ssim']:.3f} (product "
                       f"{c.get('composite_psnr_product', float('nan')):.2f}, rest {c.get('composite_psnr_rest', float('nan')):.2f}; "
                       f"fixed 0.95 blend: {c['composite_psnr_blend_0.95']:.2f})")
+    for name, c in rows.items():
+        if name.startswith("turntable"):
+            console.print(f"{name} ({c['size']}, {c['budget_min']} min, {c['steps']} steps): held-out PSNR "
+                          f"{c['psnr_matted']:.2f} dB matted, {c['psnr_in_mask']:.2f} inside the product; turns "
+                          f"{c['turns'] if c['turns'] is None else round(c['turns'], 3)} (truth {c['turns_truth']:g})")
     if "cost" in rows:
         c = rows["cost"]
         console.print(f"Δ per sample: MLP {c['ns_per_sample_mlp']:.0f} ns ({c['mlp_macs_per_sample']:,} multiply-adds), "
@@ -217,6 +264,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.case:
         result = (run_compose(args.budget_minutes) if args.case == "compose" else run_cost() if args.case == "cost"
+                  else run_turntable(args.case, args.budget_minutes, args.max_steps) if args.case.startswith("turntable")
                   else run_scene(args.case, args.budget_minutes, args.every, args.dynamic_frames, args.max_steps))
         (RESULTS / "dynamic").mkdir(parents=True, exist_ok=True)
         name = f"{args.case}_{args.tag}" if args.tag else args.case

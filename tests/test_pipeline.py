@@ -96,6 +96,39 @@ def test_demo_report_numbers(demo_out):
     assert html.count("<tr>", html.index("<details>"), html.index("</details>")) == photos + 1
 
 
+def test_demo_first_held_out_view_and_its_one_turning_product(demo_out):
+    """The demo at test size (its own studio photos, 80 steps; its clip's turntable, 300 steps): the first
+    held-out photo's PSNR bounded, the turn found, and one watch in the composition — the still scene's
+    own emptied where the turning one stands — scored at the clip's held-out times."""
+    import torch
+
+    from vitrina import runs
+    from vitrina.compose.composition import load_composition
+    from vitrina.fields.deformation import DynamicRegion
+
+    report = json.loads((demo_out / "report.json").read_text())
+    first = report["held_out"]["field"]["per_frame"][0]
+    assert first["psnr"] > 20.0, first  # measured 21.4 (the photos 08 and 16: 25.7, 23.8)
+    moving = report["composition"]["moving_product"]
+    assert abs(moving["turntable"]["turns"] - 1.0) < 0.05  # the demo's watch turns once over its clip
+    assert len(moving["frames"]) == 2 and moving["psnr"] > 21.0, moving  # measured 22.2
+    spec = json.loads((demo_out / "composition" / "composition.json").read_text())
+    carve = np.load(demo_out / "composition" / spec["carve"]["file"])
+    region = DynamicRegion(torch.as_tensor(carve["box"]), carve["occupied"].shape[0], torch.as_tensor(carve["occupied"]))
+    # the region's cells a cell away from its edge (trilinear reads there touch no vertex outside it)
+    core = -torch.nn.functional.max_pool3d(-region.mask.occupied[None, None].float(), 3, 1, 1)[0, 0] > 0
+    points = region.mask.cell_centers()[core.view(-1)]
+    still, _, _ = runs.StaticRun(Path(spec["static_run"]), {}).field()
+    (carved, _), *_ = load_composition(demo_out / "composition")
+    with torch.no_grad():
+        before, after = still.query_density(points), carved.field.query_density(points)
+    assert len(points) and float(before.max()) > 10.0 and float(after.max()) < 1e-3  # the still watch: there, gone
+    near = torch.nn.functional.max_pool3d(region.mask.occupied[None, None].float(), 3, 1, 1)[0, 0] > 0
+    outside = region.mask.cell_centers()[~near.view(-1)]  # a cell or more away from the carve: untouched
+    with torch.no_grad():
+        torch.testing.assert_close(carved.field.query_density(outside[::50]), still.query_density(outside[::50]))
+
+
 def test_report_psnr_inside_the_product_mask(demo_out):
     """Held-out PSNR inside the product's label (the scene's masks), per photo and the mean, field and asset."""
     report = json.loads((demo_out / "report.json").read_text())

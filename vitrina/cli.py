@@ -152,6 +152,9 @@ def _compose_parser(verbs) -> None:
     compose.add_argument("--blend", type=float, help="the paper's fixed color blend (0.95) instead of density weighting")
     compose.add_argument("--threshold", type=float,
                          help="RANSAC inlier distance, static scene units (default: 1%% of the markers' extent)")
+    compose.add_argument("--carve", action="store_true",
+                         help="remove the static scene's own copy of the product where the dynamic one is placed "
+                              "(found by the static scene's label maps)")
     compose.add_argument("--overwrite", action="store_true", help="replace an existing composition folder")
     compose.add_argument("--json", action="store_true", help="print the composition report as JSON")
 
@@ -160,7 +163,7 @@ def cmd_compose(args) -> int:
     from vitrina.compose import compose_runs
 
     report = compose_runs(args.static_run, args.dynamic_run, args.markers, args.out, args.blend, args.threshold,
-                          args.overwrite)
+                          args.overwrite, args.carve)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0

@@ -63,8 +63,10 @@ class DemoConfig:
 
     # the studio set; one ring of 20 photos at 40 degrees, high enough to see the floor's mat round the
     # stand that SfM needs (from 30 degrees and lower the ring's far side does not register)
+    # (the clip's light steady, as a studio's is: the turn alone changes it)
     synth: SynthConfig = field(default_factory=lambda: SynthConfig(product="watch", set="studio", width=320,
-                                                                   height=240, n_views=20, elevation_deg=40.0))
+                                                                   height=240, n_views=20, elevation_deg=40.0,
+                                                                   pulse_amount=0.0))
     # the studio's field box: around its SfM points (stand, product, the floor's mat) with a margin that
     # takes in the whole mat; beyond it lies only plain paper, for the environment map. The grid grows
     # sooner and finer than the default: the short budget's steps go to the watch's detail
@@ -74,6 +76,7 @@ class DemoConfig:
     clip_frames: int = 30
     dynamic: bool = True  # train the clip and compose it (when vitrina.train.dynamic / vitrina.compose exist)
     dynamic_budget_minutes: float = 1.5
+    dynamic_max_steps: int = 100_000  # (the tests' demo is step-limited: the same run on a loaded machine)
 
 
 def tiny_demo_config() -> DemoConfig:
@@ -81,10 +84,10 @@ def tiny_demo_config() -> DemoConfig:
     train = TrainConfig(max_steps=80, budget_minutes=2.0, rays_per_step=1024, log_every=20,
                         resolution_schedule=((0.0, 32), (0.4, 64)), occupancy_warmup=40, occupancy_every=20)
     run = RunConfig(train=train, bake_overrides={"resolution": 64, "check_views": 2, "check_size": 48},
-                    capture=CaptureConfig(max_size=240),
+                    capture=CaptureConfig(max_size=320),
                     report=ReportConfig(max_holdout=2, turntable_frames=6, turntable_size=(96, 112)))
-    return DemoConfig(synth=SynthConfig(product="watch", width=240, height=180, n_views=20), run=run,
-                      clip_frames=8, dynamic=False, dynamic_budget_minutes=0.2)
+    # the demo's own photos (smaller ones do not register: the studio's texture is the mat's and the stand's)
+    return DemoConfig(run=run, clip_frames=12, dynamic_budget_minutes=2.0, dynamic_max_steps=300)
 
 
 @dataclass
@@ -230,13 +233,31 @@ def _report(chain: Chain) -> dict:
     assets = {name: _preset_path(chain, name) for name in chain.config.size_presets}
     extra = {}
     if "compose" in chain.results and "composition" in chain.results["compose"]:
-        extra["composition"] = chain.results["compose"]
+        extra["composition"] = chain.results["compose"] | {"moving_product": _moving_product(chain)}
     stages = {name: {k: v for k, v in s.items() if k != "result"} for name, s in chain.state["stages"].items()}
     chain.log.message("rendering held-out views and the turntable with the player")
     report = build_report(chain.out, chain.scene, chain.run_dir, chain.asset, assets, stages, chain.config.report,
                           chain.results.get("bake"), extra)
     held = report["held_out"]
     return {"field_psnr": held["field"]["psnr"] if held["field"] else None, "asset_psnr": held["asset"].get("psnr")}
+
+
+def _moving_product(chain: Chain) -> dict:
+    """The composition's asset at the clip's held-out times (the clip shows the demo's own scene: its
+    frames, carried into the still scene's frame, are the composite's ground truth)."""
+    from vitrina.compose.align import Similarity
+    from vitrina.compose.synth import move_scene
+    from vitrina.datasets import load
+    from vitrina.report import REPORT_DIR, environment, moving_product_views
+
+    chain.log.message("rendering the moving product at the clip's held-out times with the player")
+    dynamic_config = json.loads((chain.out / "dynamic_run" / "config.json").read_text())
+    similarity = Similarity.from_dict(chain.results["compose"]["similarity"])
+    clip = move_scene(load(chain.out / "clip"), similarity)
+    (chain.out / REPORT_DIR).mkdir(exist_ok=True)
+    moving = moving_product_views(chain.out / "composition.vitrina", clip, dynamic_config["holdout_frames"],
+                                  chain.out / REPORT_DIR, chain.config.report, environment(chain.run_dir))
+    return moving | {"turntable": dynamic_config["resolved"].get("turntable", {}).get("value")}
 
 
 STATIC_STAGES = [
@@ -295,9 +316,11 @@ def _dynamic_stages(config: DemoConfig) -> list[Stage]:
         from vitrina.train.dynamic import DynamicTrainConfig
         from vitrina.train.run import train_run
 
-        cfg = DynamicTrainConfig(budget_minutes=config.dynamic_budget_minutes, matte=True)  # only its product is composed
-        return train_run(chain.out / "clip", chain.out / "dynamic_run", cfg, overwrite=True,
-                                 log=chain.log.message)
+        # a product on a turntable; only the product is composed. Every 5th frame is held out, for the report
+        cfg = DynamicTrainConfig(budget_minutes=config.dynamic_budget_minutes, max_steps=config.dynamic_max_steps,
+                                 matte=True, motion="turntable")
+        return train_run(chain.out / "clip", chain.out / "dynamic_run", cfg, holdout_views="::5", overwrite=True,
+                         log=chain.log.message)
 
     def compose(chain: Chain) -> dict:
         from vitrina.compose.composition import compose_runs
@@ -305,15 +328,17 @@ def _dynamic_stages(config: DemoConfig) -> list[Stage]:
         markers = _demo_markers(chain, config.synth)
         path = chain.out / "markers.json"
         path.write_text(json.dumps(markers))
+        # the still scene's own watch goes where the turning one is placed: one product in the composition
         report = compose_runs(chain.run_dir, chain.out / "dynamic_run", path, chain.out / "composition",
-                              overwrite=True)
+                              overwrite=True, carve=True)
         from vitrina.bake.dynamic import bake_composition
 
         chain.log.message(f"baking the composition ({chain.config.preset})")
         baked = bake_composition(chain.out / "composition", chain.out / "composition.vitrina",
                                  _bake_config(chain, chain.config.preset), log=chain.log.message)
         return {"composition": str(chain.out / "composition"), "alignment": report["alignment"],
-                "asset": str(chain.out / "composition.vitrina"), "bytes": baked["bytes"]}
+                "asset": str(chain.out / "composition.vitrina"), "bytes": baked["bytes"],
+                "similarity": report["similarity"]}
 
     return [Stage("clip", clip, lambda c: [c.out / "clip" / "transforms.json"]),
             Stage("dynamic", dynamic, lambda c: [c.out / "dynamic_run" / "summary.json"]),

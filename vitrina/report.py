@@ -150,6 +150,19 @@ def environment(run_dir: Path):
     return lambda dirs: envmap(torch.from_numpy(np.ascontiguousarray(dirs, np.float32))).detach().numpy()
 
 
+def _on_background(render, cameras, i: int, background) -> tuple[np.ndarray, dict]:
+    """``(rgb, the player's output)`` of ``render(background color or None)`` for camera i, with the run's
+    environment map ``background`` (None: the asset's own color) composited behind the asset."""
+    if background is None:
+        out = render(None)
+        return out["rgb"], out
+    out = render(np.zeros(3, np.float32))
+    _, dirs = cameras.image_rays(i)
+    dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    env = background(dirs.reshape(-1, 3)).reshape(out["rgb"].shape)
+    return out["rgb"] + (1.0 - out["opacity"])[..., None] * env, out
+
+
 def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConfig, background=None) -> dict:
     """The player's render of each held-out frame beside its photo and the error: PSNR (whole frame and
     inside the product's mask) / SSIM of the asset and the player's frame times at the capture's resolution.
@@ -167,15 +180,8 @@ def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConf
     for i in list(frames)[:config.max_holdout]:
         i = int(i)
         truth = scene.load_image(i)
-        if background is None:
-            out = player.render(scene.cameras, i, RenderConfig())
-            render = out["rgb"]
-        else:
-            out = player.render(scene.cameras, i, RenderConfig(), background=np.zeros(3, np.float32))
-            _, dirs = scene.cameras.image_rays(i)
-            dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
-            env = background(dirs.reshape(-1, 3)).reshape(truth.shape)
-            render = out["rgb"] + (1.0 - out["opacity"])[..., None] * env
+        render, out = _on_background(lambda bg: player.render(scene.cameras, i, RenderConfig(), background=bg),
+                                     scene.cameras, i, background)
         stem = names[i]
         strip = np.concatenate([truth, render, error_image(render, truth, config.error_gain)], 1)
         _png(out_dir / f"heldout_{stem}.png", strip)
@@ -192,6 +198,30 @@ def held_out_views(asset: Path, scene, frames, out_dir: Path, config: ReportConf
             "ms_mean": round(float(np.mean([r["ms"] for r in rows])), 1),
             "background": "the run's environment map, composited behind the asset" if background is not None
             else "the asset's own background color"}
+
+
+def moving_product_views(asset: Path, clip, frames, out_dir: Path, config: ReportConfig, background=None) -> dict:
+    """The composition's asset (the still scene and the moving product) rendered by the player at the
+    clip's held-out ``frames``, each at its own camera (``clip``'s cameras already in the asset's frame)
+    and time, beside the clip's frame and the error: PSNR over the frame and inside the product's mask
+    (the clip's label maps). ``background`` as in :func:`held_out_views`. For a clip of the same scene as
+    the still capture (the demo's), whose frames are then the composite's ground truth."""
+    from vitrina.asset import read_asset
+    from vitrina.player import RenderConfig
+    from vitrina.player.dynamic import AnimatedScene
+
+    animated = AnimatedScene(read_asset(asset))
+    names = clip.frame_names()
+    rows = []
+    for i in list(frames)[:config.max_holdout]:
+        i, truth = int(i), clip.load_image(int(i))
+        time = float(clip.times[i])
+        render, _ = _on_background(lambda bg: animated.render(clip.cameras, i, RenderConfig(), background=bg, clip=time),
+                                   clip.cameras, i, background)
+        _png(out_dir / f"moving_{names[i]}.png", np.concatenate([truth, render, error_image(render, truth, config.error_gain)], 1))
+        rows.append({"frame": names[i], "time": round(time, 4), "image": f"{REPORT_DIR}/moving_{names[i]}.png",
+                     "psnr": round(psnr(render, truth), 3), "psnr_in_mask": product_psnr(render, truth, clip, i)})
+    return {"frames": rows, "psnr": _mean(r["psnr"] for r in rows), "psnr_in_mask": _mean(r["psnr_in_mask"] for r in rows)}
 
 
 def turntable(asset: Path, out_dir: Path, config: ReportConfig) -> dict | None:
@@ -304,6 +334,20 @@ def render_html(report: dict) -> str:
                                "asset SSIM"]))
     if fld:
         parts.append(f"<p>LPIPS of the field: {html.escape(str(fld['lpips']))}.</p>")
+    moving = (report.get("composition") or {}).get("moving_product")
+    if moving:
+        turn = moving.get("turntable")
+        parts.append("<h3>The moving product</h3>")
+        if turn:
+            parts.append(f"<p>A turntable: {turn['turns']:+.3f} turns over the clip, estimated from its label maps. "
+                         f"The composition's asset (the still scene without its own product, the turning one placed "
+                         f"on the stand) at the clip's held-out times: clip frame | player | error.</p>")
+        for r in moving["frames"]:
+            parts.append(f"<p>{html.escape(r['frame'])} (t = {r['time']:.2f}): PSNR {r['psnr']:.2f} dB, "
+                         f"{_fmt(r['psnr_in_mask'])} dB inside the product's mask<br><img src='{r['image']}'></p>")
+        rows = [[f"{r['frame']} (t = {r['time']:.2f})", _fmt(r["psnr"]), _fmt(r["psnr_in_mask"])] for r in moving["frames"]]
+        rows.append(["mean", _fmt(moving["psnr"]), _fmt(moving["psnr_in_mask"])])
+        parts.append(_table(rows, ["held-out time", "asset (player) PSNR, dB", "PSNR in the product's mask, dB"]))
     summary = [f"{tr['train_frames']} training views, {tr['holdout_frames']} held out; "
                f"{tr['summary']['steps']} steps in {_fmt(float(tr['summary']['seconds']), 0)} s of training"]
     if report["assets"]:

@@ -30,6 +30,7 @@ from vitrina.render.joint import PlacedField, render_image_joint
 from vitrina.train.run import evaluate_frames
 
 SPEC = "composition.json"
+CARVE = "carve.npz"  # the static field's cells that hold the product the dynamic run replaces
 
 
 def is_composition(path: Path) -> bool:
@@ -90,8 +91,10 @@ def read_markers(path: Path) -> dict:
 
 
 def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: Path, blend: float | None = None,
-                 threshold: float | None = None, overwrite: bool = False) -> dict:
-    """Align the dynamic run to the static one from the markers and write ``out/composition.json``."""
+                 threshold: float | None = None, overwrite: bool = False, carve: bool = False) -> dict:
+    """Align the dynamic run to the static one from the markers and write ``out/composition.json``;
+    ``carve``: also ``out/carve.npz``, the static scene's own product where the dynamic one goes
+    (:func:`carve_region`), removed from the static field whenever the composition is read."""
     static_run, dynamic_run, out = Path(static_run).resolve(), Path(dynamic_run).resolve(), Path(out)
     if is_dynamic_run(static_run) or not (static_run / "checkpoints" / "field.pt").exists():
         raise VitrinaError(f"{static_run} is not a static run (train it without --dynamic)")
@@ -118,9 +121,54 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
               "inliers": inliers.tolist(),
               "alignment": {"rms_3d": float(np.sqrt(np.mean(np.sum((placed - static_points)[inliers] ** 2, -1)))),
                             "reprojection": error}}
+    carved = carve_region(static_scene, views, static_run, similarity, dynamic_run) if carve else None
+    if carved is not None:
+        report["carve"] = {"fraction": carved.mask.fraction, "file": CARVE}
     make_folder(out, "composition", replace=True)
+    if carved is not None:
+        np.savez(out / CARVE, box=carved.box.numpy(), occupied=carved.mask.occupied.numpy())
     atomic_text(out / SPEC, json.dumps(report, indent=2))
     return report
+
+
+def carve_region(scene: Scene, views, static_run: Path, similarity: Similarity, dynamic_run: Path,
+                 resolution: int = 64):
+    """Where the static scene holds the product that the dynamic run replaces: the visual hull of the
+    static capture's product label maps (static world, dilated by a cell), kept where the placed
+    dynamic region reaches. One product in the composition, not the still one and the moving one."""
+    from vitrina.fields.deformation import DynamicRegion, region_from_masks
+
+    if not scene.has_masks:
+        raise VitrinaError("--carve needs the static scene's label maps to find its product (vitrina process makes "
+                           "them)")
+    product = [k for k, name in scene.mask_classes.items() if name == "product"]
+    if not product:
+        raise VitrinaError("--carve: the static scene's label maps name no 'product' class")
+    hull = region_from_masks(scene, views, scene.scene_box, product, resolution, window=2 * len(views))
+    if hull is None or not bool(hull.mask.occupied.any()):
+        raise VitrinaError("--carve: the static scene's label maps show no product to carve")
+    placed, _ = runs.open(dynamic_run).placed()
+    centres = hull.mask.cell_centers().double()
+    rotation, scale = torch.as_tensor(similarity.rotation), float(similarity.scale)
+    in_object = ((centres - torch.as_tensor(similarity.translation)) @ rotation) / scale  # x_o = R^T (x - T) / s
+    reached = placed.field.region.contains(in_object.float()).view(hull.mask.occupied.shape)
+    return DynamicRegion(hull.box, resolution, hull.mask.occupied & reached)
+
+
+def _carve(field, path: Path) -> None:
+    """The static field's density emptied in ``path``'s carve region (see :func:`carve_region`)."""
+    from vitrina.fields.deformation import DynamicRegion
+    from vitrina.fields.grid import EMPTY_RAW
+
+    saved = np.load(path)
+    region = DynamicRegion(torch.as_tensor(saved["box"]), saved["occupied"].shape[0], torch.as_tensor(saved["occupied"]))
+    r = field.resolution
+    ticks = torch.linspace(0, 1, r)
+    grid = torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3)
+    vertices = field.box[0] + grid * (field.box[1] - field.box[0])
+    inside = region.contains(vertices)
+    with torch.no_grad():
+        field.density.view(-1)[inside] = EMPTY_RAW
 
 
 def load_composition(path: Path) -> tuple[list[PlacedField], CheckpointMeta, float, float, float | None]:
@@ -132,6 +180,8 @@ def load_composition(path: Path) -> tuple[list[PlacedField], CheckpointMeta, flo
     except FileNotFoundError:
         raise VitrinaError(f"{path} is not a composition (no {SPEC}); make one with vitrina compose") from None
     field, occupancy, meta = runs.StaticRun(Path(spec["static_run"]), {}).field(world_space="be composed")
+    if "carve" in spec:
+        _carve(field, path / spec["carve"]["file"])
     dynamic_run = runs.open(Path(spec["dynamic_run"]))
     if not isinstance(dynamic_run, runs.DynamicRun):
         raise VitrinaError(f"{spec['dynamic_run']} is not a dynamic run (train it with --dynamic)")

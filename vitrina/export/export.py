@@ -86,8 +86,10 @@ def mesh_from_volume(volume: DensityVolume, config: ExportConfig, log=print):
         mesh.remove_degenerate_triangles()
         mesh.remove_unreferenced_vertices()
         log(f"  simplified to {len(mesh.triangles)} triangles")
-    return (np.asarray(mesh.vertices), np.asarray(mesh.triangles), np.clip(np.asarray(mesh.vertex_colors), 0, 1),
-            iso)
+    # the volume's padding and the decimation can put vertices up to a voxel past the box, where the
+    # asset holds nothing (content that the box cuts, e.g. a floor, closes there)
+    vertices = np.clip(np.asarray(mesh.vertices), volume.box[0], volume.box[1])
+    return vertices, np.asarray(mesh.triangles), np.clip(np.asarray(mesh.vertex_colors), 0, 1), iso
 
 
 def write_glb(out: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> None:

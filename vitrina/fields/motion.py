@@ -163,7 +163,8 @@ def _swept_cylinder(scene, frames, masks) -> tuple[np.ndarray, float, float, flo
             continue
         radius = max(radius, np.abs(us + 0.5 - uv[0, 0]).max() * depth[0] / float(cameras.fx[i]))
         half = np.array([vs.min(), vs.max() + 1.0]) - uv[0, 1]
-        z0, z1 = min(z0, pivot[2] - half[1] * depth[0] / float(cameras.fy[i])), max(z1, pivot[2] - half[0] * depth[0] / float(cameras.fy[i]))
+        per_px = depth[0] / float(cameras.fy[i])  # world units a pixel at the pivot's depth (image v points down)
+        z0, z1 = min(z0, pivot[2] - half[1] * per_px), max(z1, pivot[2] - half[0] * per_px)
     return pivot, 1.1 * radius, z0, z1
 
 
