@@ -127,3 +127,25 @@ def test_turntable_beats_the_deformation_field_on_a_turn(turntable_run):
     train_run(root / "clip", root / "free", config, holdout_views="::4", log=lambda r: None)
     assert _held_out_inside(root, "run") > _held_out_inside(root, "free") + 4.0  # measured 21.0 against 15.1
     assert summary["steps"] == 300
+
+
+def test_a_turn_is_baked_everywhere_in_its_displacement_grids():
+    """Zero beyond the region would blend into the turn across the region's edge (streaks along the
+    swept cylinder's wall): a rigid turn's grids hold the turn at every vertex, exactly (it is affine)."""
+    from vitrina.bake.dynamic import displacement_grids, keyframes_for
+    from vitrina.fields.deformation import DeformedField, DynamicRegion
+    from vitrina.fields.grid import GridField, GridFieldConfig
+
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    turn = Turntable((0.0, 0.0, 1.0), (0.1, 0.0, 0.0), turns=1.0)
+    occupied = torch.zeros(4, 4, 4, dtype=torch.bool)
+    occupied[1:3, 1:3, :] = True  # a column in the middle: most vertices lie outside it
+    field = DeformedField(GridField(GridFieldConfig(), box, resolution=8),
+                          DeformationField(DeformationFieldConfig(hidden=8), box, turn), DynamicRegion(box, 4, occupied))
+    assert keyframes_for(field) == 37  # one every 10 degrees of the turn
+    grids, _, _ = displacement_grids(field, 5, 6)
+    ticks = torch.linspace(0, 1, 6)
+    vertices = box[0] + torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3) * 2
+    for k, t in enumerate(np.linspace(0, 1, 5)):
+        expected = turn(vertices, torch.full((len(vertices),), float(t))).detach().numpy().reshape(6, 6, 6, 3)
+        np.testing.assert_allclose(grids[k], expected, atol=1e-5)

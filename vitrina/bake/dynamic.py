@@ -55,11 +55,15 @@ class _Crop(torch.nn.Module):
 @torch.no_grad()
 def displacement_grids(dynamic: DeformedField, keyframes: int, dims: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Δ at the ``dims^3`` vertices of the deformation's box at ``keyframes`` times in [0, 1], zero at
-    vertices outside the region -> ``(K, D, D, D, 3)`` float, and the canonical points' min / max corner."""
+    vertices outside the region (a rigid turn: everywhere) -> ``(K, D, D, D, 3)`` float, and the canonical points' min / max corner."""
     box = dynamic.deformation.box
     ticks = torch.linspace(0, 1, dims)
     vertices = box[0] + torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3) * (box[1] - box[0])
     inside = dynamic.region.contains(vertices)
+    if dynamic.deformation.rigid is not None:
+        # a turn holds everywhere: zero beyond the region would blend into it across the region's edge
+        # and send those points into the product (streaks along the swept cylinder's wall)
+        inside[:] = True
     grids, lo, hi = [], vertices.min(0).values, vertices.max(0).values
     for t in np.linspace(0.0, 1.0, keyframes):
         delta = torch.zeros_like(vertices)
@@ -135,6 +139,7 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int | 
     from vitrina import runs
     from vitrina.asset import write_asset
 
+    start = time.perf_counter()
     folder = runs.open(run)
     if not isinstance(folder, runs.DynamicRun):
         raise VitrinaError(f"{run} holds a static field; train it with --dynamic")
@@ -143,7 +148,7 @@ def bake_dynamic_run(run: Path, out: Path, config: BakeConfig, keyframes: int | 
     asset, report = bake_dynamic(placed.field, config, placed.occupancy, asset_background(meta, log), keyframes, log=log)
     write_asset(out, asset)
     report = dict(report)
-    report.update(path=str(out), bytes=Path(out).stat().st_size)
+    report.update(path=str(out), bytes=Path(out).stat().st_size, seconds=round(time.perf_counter() - start, 2))
     return report
 
 
@@ -153,6 +158,7 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int |
     from vitrina.asset import write_asset
     from vitrina.compose.composition import load_composition
 
+    start = time.perf_counter()
     (static, dynamic), meta, _, _, blend = load_composition(path)
     if blend is not None:
         log(f"  note: the asset composites densities additively; the composition's fixed blend {blend} is not baked")
@@ -170,5 +176,5 @@ def bake_composition(path: Path, out: Path, config: BakeConfig, keyframes: int |
     report = dict(result.report) | {"dynamic": report_dynamic}
     result.asset.bake = report
     write_asset(out, result.asset)
-    report.update(path=str(out), bytes=Path(out).stat().st_size)
+    report.update(path=str(out), bytes=Path(out).stat().st_size, seconds=round(time.perf_counter() - start, 2))
     return report
