@@ -107,7 +107,9 @@ def test_published_page_draws_plays_turns_and_reports(browser, site, dynamic_ass
                              "return window.vitrina.renderCamera(camera); }", [camera_json(cams, 0)])
         screen = np.asarray(Image.open(io.BytesIO(page.locator("#view").screenshot())))[..., :3] / 255
         page.mouse.move(250, 100)
-        before, read = page.evaluate("() => window.vitrina.viewer.controls.azimuth"), time.monotonic()
+        # the clock starts before the read: the page turns on while the reading comes back
+        read = time.monotonic()
+        before = page.evaluate("() => window.vitrina.viewer.controls.azimuth")
         page.mouse.down()  # autorotation stops here
         drift = math.degrees(AUTOROTATE_RAD_S) * (time.monotonic() - read)
         page.mouse.move(290, 100, steps=4)
