@@ -154,3 +154,22 @@ def test_bake_and_render_verbs(field, tmp_path, capsys):
         assert main(argv) == 1
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "error:" in err and "Traceback" not in err
+
+
+def test_a_level_without_bricks_decodes_and_renders_empty():
+    """A level whose object holds nothing (e.g. the static part of a dynamic bake whose region is the
+    whole scene): no bricks to decode, and the player draws only the background."""
+    from vitrina.asset import QuantizedLevel
+    from vitrina.cameras import Cameras, look_at
+    from vitrina.player import RenderConfig
+    from vitrina.player.scene import PlayerScene, dequantize_level
+
+    empty = QuantizedLevel(0.25, (-1.0, -1.0, -1.0), (8, 8, 8), 8, np.full((1, 1, 1), -1, np.int32),
+                           np.zeros((0, 8, 8, 8), np.uint16), np.zeros((0, 8, 8, 8), np.uint8))
+    level = dequantize_level(empty)
+    assert level.rgba.shape == (0, 512, 4)
+    scene = PlayerScene([level], [], np.array([[-1.0] * 3, [1.0] * 3]), np.array([0.2, 0.4, 0.6], np.float32))
+    cams = Cameras(look_at(np.array([0.0, -3.0, 0.5]), np.zeros(3))[None], 20.0, 20.0, 8.0, 6.0, 16, 12)
+    out = scene.render(cams, 0, RenderConfig())
+    np.testing.assert_allclose(out["rgb"], np.broadcast_to([0.2, 0.4, 0.6], (12, 16, 3)), atol=1e-6)
+    assert float(out["opacity"].max()) == 0.0

@@ -36,11 +36,12 @@ class SparseLevel:
 
 
 def dequantize_level(q: QuantizedLevel) -> SparseLevel:
-    rgba = np.empty((q.brick_count, q.brick_size ** 3, 4), np.float32)
-    rgba[..., :3] = dequantize_rgb(q.rgb.reshape(q.brick_count, -1), q.rgb_bits, q.rgb_min, q.rgb_max)
-    rgba[..., 3] = dequantize_density(q.density.reshape(q.brick_count, -1), q.density_gamma, q.density_min,
-                                      q.density_max)
-    view = None if q.view is None else dequantize_view(q.view.reshape(q.brick_count, -1, VIEW_COEFFICIENTS),
+    # the voxel count spelt out: a level with no bricks (all its content elsewhere) has nothing to infer -1 from
+    n, voxels = q.brick_count, q.brick_size ** 3
+    rgba = np.empty((n, voxels, 4), np.float32)
+    rgba[..., :3] = dequantize_rgb(q.rgb.reshape(n, voxels), q.rgb_bits, q.rgb_min, q.rgb_max)
+    rgba[..., 3] = dequantize_density(q.density.reshape(n, voxels), q.density_gamma, q.density_min, q.density_max)
+    view = None if q.view is None else dequantize_view(q.view.reshape(n, voxels, VIEW_COEFFICIENTS),
                                                        q.view_min, q.view_max)
     return SparseLevel(q.voxel_size, np.asarray(q.origin, np.float64), tuple(q.dims), q.brick_size,
                        np.array(q.indirection, np.int32), rgba, view)
