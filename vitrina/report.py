@@ -220,8 +220,8 @@ def moving_product_views(asset: Path, clip, frames, out_dir: Path, config: Repor
                                    clip.cameras, i, background)
         _png(out_dir / f"moving_{names[i]}.png", np.concatenate([truth, render, error_image(render, truth, config.error_gain)], 1))
         rows.append({"frame": names[i], "time": round(time, 4), "image": f"{REPORT_DIR}/moving_{names[i]}.png",
-                     "psnr": round(psnr(render, truth), 3), "psnr_in_mask": product_psnr(render, truth, clip, i)})
-    return {"frames": rows, "psnr": _mean(r["psnr"] for r in rows), "psnr_in_mask": _mean(r["psnr_in_mask"] for r in rows)}
+                     "psnr": round(psnr(render, truth), 3), "psnr_product": product_psnr(render, truth, clip, i)})
+    return {"frames": rows, "psnr": _mean(r["psnr"] for r in rows), "psnr_product": _mean(r["psnr_product"] for r in rows)}
 
 
 def turntable(asset: Path, out_dir: Path, config: ReportConfig) -> dict | None:
@@ -344,9 +344,9 @@ def render_html(report: dict) -> str:
                          f"on the stand) at the clip's held-out times: clip frame | player | error.</p>")
         for r in moving["frames"]:
             parts.append(f"<p>{html.escape(r['frame'])} (t = {r['time']:.2f}): PSNR {r['psnr']:.2f} dB, "
-                         f"{_fmt(r['psnr_in_mask'])} dB inside the product's mask<br><img src='{r['image']}'></p>")
-        rows = [[f"{r['frame']} (t = {r['time']:.2f})", _fmt(r["psnr"]), _fmt(r["psnr_in_mask"])] for r in moving["frames"]]
-        rows.append(["mean", _fmt(moving["psnr"]), _fmt(moving["psnr_in_mask"])])
+                         f"{_fmt(r['psnr_product'])} dB inside the product's mask<br><img src='{r['image']}'></p>")
+        rows = [[f"{r['frame']} (t = {r['time']:.2f})", _fmt(r["psnr"]), _fmt(r["psnr_product"])] for r in moving["frames"]]
+        rows.append(["mean", _fmt(moving["psnr"]), _fmt(moving["psnr_product"])])
         parts.append(_table(rows, ["held-out time", "asset (player) PSNR, dB", "PSNR in the product's mask, dB"]))
     summary = [f"{tr['train_frames']} training views, {tr['holdout_frames']} held out; "
                f"{tr['summary']['steps']} steps in {_fmt(float(tr['summary']['seconds']), 0)} s of training"]

@@ -121,7 +121,7 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
               "inliers": inliers.tolist(),
               "alignment": {"rms_3d": float(np.sqrt(np.mean(np.sum((placed - static_points)[inliers] ** 2, -1)))),
                             "reprojection": error}}
-    carved = carve_region(static_scene, views, static_run, similarity, dynamic_run) if carve else None
+    carved = carve_region(static_scene, views, similarity, dynamic_run) if carve else None
     if carved is not None:
         report["carve"] = {"fraction": carved.mask.fraction, "file": CARVE}
     make_folder(out, "composition", replace=True)
@@ -131,8 +131,7 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
     return report
 
 
-def carve_region(scene: Scene, views, static_run: Path, similarity: Similarity, dynamic_run: Path,
-                 resolution: int = 64):
+def carve_region(scene: Scene, views, similarity: Similarity, dynamic_run: Path, resolution: int = 64):
     """Where the static scene holds the product that the dynamic run replaces: the visual hull of the
     static capture's product label maps (static world, dilated by a cell), kept where the placed
     dynamic region reaches. One product in the composition, not the still one and the moving one."""

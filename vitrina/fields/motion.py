@@ -1,4 +1,4 @@
-"""The rigid part of a moving product: a turntable, estimated from the label maps and refined in training.
+"""The rigid part of a moving product: a turntable, estimated from the label maps.
 
 A product on a turntable turns about one axis at a steady speed. Δ(x, t) as an MLP would have to learn
 that coherent motion point by point (it fails once the product moves more than its own size, issue 33);
@@ -7,11 +7,12 @@ canonical frame is the product at t = 0, so a world point x at time t comes from
 
     x_c = R(axis, -θ(t)) (x - pivot) + pivot,   θ(t) = 2π · turns · t   (t in [0, 1], right-handed about axis)
 
-and the residual Δ of :class:`~vitrina.fields.deformation.DeformationField` handles what is not rigid.
-:func:`estimate_turntable` starts it: the axis is the scene's up (+z: vitrina's scenes are normalised
-so) through the middle of the region the label maps say the product sweeps, the speed is the one whose
-visual hull over all frames is largest (a wrong speed carves the product away; turntable clips have one
-camera per time, so no other frame-to-frame cue is free).
+(:class:`~vitrina.fields.deformation.DeformationField` adds it to its MLP's residual, which a
+turntable run leaves at zero). :func:`estimate_turntable` finds it: the axis is the scene's up (+z:
+vitrina's scenes are normalised so) through the point nearest to every silhouette's centroid ray, the
+speed is the one whose visual hull best covers every frame's silhouette (a wrong speed carves the
+product away; turntable clips have one camera per time, so no other frame-to-frame cue is free). The
+training (:mod:`vitrina.train.turntable`) keeps it fixed.
 """
 from __future__ import annotations
 
@@ -178,8 +179,8 @@ def estimate_turntable(scene, frames, dynamic_labels, resolution: int = 20,
     pixel, dilated by a pixel to carve (cells are coarse) and compared undilated. Speeds: a coarse
     search over ±``SPEED_RANGE`` turns, then a fine one at twice the resolution around the best; the
     best is a plateau (a hull of coarse cells explains its silhouettes for nearby speeds too), so the
-    middle of the plateau is taken. Training refines it (the speed is a parameter). Returns the
-    turntable and the cylinder it sweeps, ``(radius, z0, z1)`` world units.
+    middle of the plateau is taken. Returns the turntable and the cylinder it sweeps, ``(radius, z0,
+    z1)`` world units.
     """
     import cv2
 

@@ -30,6 +30,12 @@ def resize_scene(scene: Scene, factor: float) -> Scene:
                  root=scene.root, metadata=dict(scene.metadata))
 
 
+def frame_step(times) -> float:
+    """The clip's time between frames (the median step of its distinct times; 0 for a single time)."""
+    unique = np.unique(times)
+    return float(np.median(np.diff(unique))) if len(unique) > 1 else 0.0
+
+
 def dynamic_labels(scene: Scene, configured) -> list[int]:
     if configured:
         return [int(v) for v in configured]

@@ -20,7 +20,7 @@ from vitrina.errors import VitrinaError
 from vitrina.fields.deformation import (DeformationField, DeformedField, DynamicRegion, TimeAppearance,
                                         region_from_masks, temporal_loss)
 from vitrina.render.deformed import render_image_deformed, render_rays_deformed
-from vitrina.train.clips import dynamic_labels
+from vitrina.train.clips import dynamic_labels, frame_step
 from vitrina.train.config import DynamicTrainConfig
 from vitrina.train.data import Batch, TrainData
 from vitrina.train.model import StaticModel
@@ -87,8 +87,7 @@ class DynamicModel(StaticModel):
         counts = torch.as_tensor([int(scene.cameras.width[i] * scene.cameras.height[i]) for i in frames])
         times = torch.as_tensor(scene.times[frames], dtype=torch.float32)
         self.ray_times = torch.repeat_interleave(times, counts)  # (N,) the time of every bank ray
-        unique = np.unique(scene.times[frames])
-        self.frame_dt = float(np.median(np.diff(unique))) if len(unique) > 1 else 0.0  # "t + 1" of eq. 3
+        self.frame_dt = frame_step(scene.times[frames])  # "t + 1" of eq. 3
         self.ray_alpha = None  # (N,) the matte's alpha of every bank ray (1: the product)
         if config.matte and config.matte_alpha > 0:
             labels = dynamic_labels(scene, config.dynamic_labels)
@@ -157,7 +156,7 @@ class DynamicModel(StaticModel):
     def load_extra_state(self, state: dict, extra: dict | None) -> None:
         dynamic = None if extra is None else extra.get("dynamic")
         if dynamic is not None:
-            self.deformation = DeformationField.from_state(self.config.deformation, dynamic["deformation"])
+            self.deformation.load_state_dict(dynamic["deformation"])
             if self.appearance is not None and dynamic.get("appearance") is not None:
                 self.appearance.load_state_dict(dynamic["appearance"])
             self.region = DynamicRegion.from_state(dynamic["region"])

@@ -24,8 +24,9 @@ from vitrina.errors import VitrinaError
 from vitrina.fields.deformation import DeformationField, DeformedField, DynamicRegion, region_from_masks
 from vitrina.fields.motion import Turntable, estimate_turntable
 from vitrina.fields.occupancy import OccupancyGrid
-from vitrina.train.clips import dynamic_labels
+from vitrina.train.clips import dynamic_labels, frame_step
 from vitrina.train.config import DynamicTrainConfig, TrainConfig
+from vitrina.train.dynamic import occupied_box
 from vitrina.train.model import StaticModel
 from vitrina.train.schedule import Growth
 from vitrina.train.trainer import Trainer
@@ -63,8 +64,7 @@ def swept_region(turn: Turntable, radius: float, z0: float, z1: float, box: torc
     """The cylinder about the turn's axis that holds the product at every time, one cell wider, as a
     region grid over ``box``."""
     cell = float(((box[1] - box[0]) / resolution).max())
-    ticks = (torch.arange(resolution, dtype=torch.float32) + 0.5) / resolution
-    centres = box[0] + torch.stack(torch.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).view(-1, 3) * (box[1] - box[0])
+    centres = OccupancyGrid(box, resolution).cell_centers()
     across = (centres[:, :2] - turn.pivot.detach()[:2]).norm(dim=1)
     occupied = (across <= radius + cell) & (centres[:, 2] >= z0 - cell) & (centres[:, 2] <= z1 + cell)
     return DynamicRegion(box, resolution, occupied.view((resolution,) * 3))
@@ -75,12 +75,9 @@ class TurntableModel(StaticModel):
 
     turn: Turntable
     region: DynamicRegion
+    deformation: DeformationField  # the turn, its MLP residual zero
     dynamic_config: DynamicTrainConfig
     frame_dt: float
-
-    @property
-    def deformation(self) -> DeformationField:
-        return DeformationField(self.dynamic_config.deformation, self.region.box, self.turn)
 
     @property
     def dynamic_field(self) -> DeformedField:
@@ -126,9 +123,7 @@ class TurntableTrainer(Trainer):
         turn, (radius, z0, z1) = estimate_turntable(scene, frames, labels, log=notes.append)
         scene_box = torch.as_tensor(scene.scene_box, dtype=torch.float32)
         region = swept_region(turn, radius, z0, z1, scene_box, config.region_resolution)
-        cells = region.mask.occupied.nonzero()
-        g, size = region.mask.resolution, scene_box[1] - scene_box[0]
-        box = torch.stack([scene_box[0] + cells.min(0).values / g * size, scene_box[0] + (cells.max(0).values + 1) / g * size])
+        box = occupied_box(region)
         self.clip = scene
         turned = turned_scene(scene, turn, labels, box.numpy().astype(np.float64))
         super().__init__(turned, still_config(config), frames, log, growth=HullGrowth())
@@ -140,10 +135,10 @@ class TurntableTrainer(Trainer):
             occupancy.occupied = hull.mask.occupied.clone()
         self.notes[:0] = notes + [f"dynamic region: the turn's cylinder, radius {radius:.3f}, "
                                   f"{region.mask.fraction:.1%} of the box; the product trained still in its own frame"]
-        unique = np.unique(scene.times[frames])
         model = self.model
         model.turn, model.region, model.dynamic_config = turn, region, config
-        model.frame_dt = float(np.median(np.diff(unique))) if len(unique) > 1 else 0.0
+        model.deformation = DeformationField(config.deformation, region.box, turn)
+        model.frame_dt = frame_step(scene.times[frames])
         model.resolved["turntable"] = {"value": turn.describe(), "why": "estimated from the label maps"}
 
     dynamic_field = property(lambda self: self.model.dynamic_field)
