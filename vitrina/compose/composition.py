@@ -25,7 +25,7 @@ from vitrina.datasets import Scene, load
 from vitrina import runs
 from vitrina.errors import VitrinaError
 from vitrina.runs import CheckpointMeta, is_dynamic_run
-from vitrina.outputs import atomic_text, check_folder, make_folder
+from vitrina.outputs import atomic_file, atomic_text, check_folder, make_folder
 from vitrina.render.joint import PlacedField, render_image_joint
 from vitrina.train.run import evaluate_frames
 
@@ -126,7 +126,8 @@ def compose_runs(static_run: Path, dynamic_run: Path, markers_path: Path, out: P
         report["carve"] = {"fraction": carved.mask.fraction, "file": CARVE}
     make_folder(out, "composition", replace=True)
     if carved is not None:
-        np.savez(out / CARVE, box=carved.box.numpy(), occupied=carved.mask.occupied.numpy())
+        with atomic_file(out / CARVE) as tmp:
+            np.savez(tmp, box=carved.box.numpy(), occupied=carved.mask.occupied.numpy())
     atomic_text(out / SPEC, json.dumps(report, indent=2))
     return report
 
